@@ -5,18 +5,16 @@
 
 from __future__ import annotations
 
-import argparse
 import tempfile
 import time
 from pathlib import Path
 
-from common import RESULTS, write_section
+from common import REPO, RESULTS, ucm_split_args, write_section
 
 from cgrs.data import read_captions_jsonl
 from cgrs.metrics import sampling_error
 from cgrs.pipeline import Pipeline, PipelineConfig, evaluate, sweep_alpha
 
-REPO = Path(__file__).resolve().parents[1]
 PUBLISHED = {"R@1": 19.3, "R@5": 64.9, "R@10": 94.3}
 TARGET_COARSE = {"R@1": 16.0, "R@5": 60.0, "R@10": 88.0}
 
@@ -35,10 +33,7 @@ def _verdict(values: dict, target: dict) -> str:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("--data", type=Path, default=REPO.parent / "shared" / "data" / "ucm_captions")
-    parser.add_argument("--split", default="val")
-    args = parser.parse_args()
+    args = ucm_split_args(__doc__)
     data = read_captions_jsonl(args.data, split=args.split)
     alphas = [i / 10 for i in range(11)]
     with tempfile.TemporaryDirectory() as cache:

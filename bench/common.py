@@ -8,6 +8,17 @@ import platform
 from pathlib import Path
 
 RESULTS = Path(__file__).resolve().parent / "results"
+REPO = Path(__file__).resolve().parents[1]
+
+
+def ucm_split_args(description: str | None):
+    """``--data`` (a captions JSONL folder, default ../shared/data/ucm_captions) and ``--split`` (default val)."""
+    import argparse
+
+    parser = argparse.ArgumentParser(description=description)
+    parser.add_argument("--data", type=Path, default=REPO.parent / "shared" / "data" / "ucm_captions")
+    parser.add_argument("--split", default="val")
+    return parser.parse_args()
 
 
 def machine() -> str:
