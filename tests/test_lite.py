@@ -77,6 +77,10 @@ def test_missing_or_bad_folder_is_a_clear_error(tmp_path):
     (tmp_path / HEADS_FILE).write_bytes(b"")
     with pytest.raises(ModelLoadError, match="invalid JSON"):
         LiteEncoder(tmp_path)
+    config = json.loads((DEFAULT_LITE_DIR / "config.json").read_text())
+    (tmp_path / "config.json").write_text(json.dumps({**config, "image_parts": ["r5_mean", "r5_median"]}))
+    with pytest.raises(ModelLoadError, match=r"config\.json: bad lite head config .*'r5_median'"):
+        LiteEncoder(tmp_path)
 
 
 def _tiny_dataset(tmp_path: Path) -> Path:

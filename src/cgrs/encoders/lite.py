@@ -39,11 +39,10 @@ LITE0_BLOCKS = (
 )
 IMAGE_SIZE = 256
 # Pooled parts a head can read: "<stage>_<pool>". Stages: r3 (40 channels, stride 8), r4 (112,
-# stride 16), r5 (320, the last block, stride 32), r6 (1280, the head convolution). Pools: mean, max,
-# gem (generalised mean, p = 3; r6 only, which is non-negative), center (mean of the central half
-# window) and ring (mean of the rest): all invariant to the dihedral group, like the scenes.
+# stride 16), r5 (320, the last block, stride 32), r6 (1280, the head convolution). Pools: mean and
+# max over the map, both invariant to the dihedral group, like the scenes.
 STAGE_CHANNELS = {"r3": 40, "r4": 112, "r5": 320, "r6": 1280}
-POOLS = ("mean", "max", "gem", "center", "ring")
+POOLS = ("mean", "max")
 DEFAULT_IMAGE_PARTS = ["r3_mean", "r3_max", "r4_mean", "r4_max", "r5_mean", "r5_max", "r6_mean", "r6_max"]
 TEXT_PARTS = {"mean": 384, "max": 384, "l3_mean": 384}
 TEXT_MAX_LENGTH = 256
@@ -53,9 +52,8 @@ TEXT_SPEC = "minilm-l6:mean,max,l3_mean"
 def part_channels(name: str) -> int:
     """Width of one pooled image part; unknown names raise naming the known ones."""
     stage, _, pool = name.partition("_")
-    if stage not in STAGE_CHANNELS or pool not in POOLS or (pool == "gem" and stage != "r6"):
-        raise ModelLoadError(f"unknown image feature part {name!r}; known: <{'|'.join(STAGE_CHANNELS)}>_<{'|'.join(POOLS)}> "
-                             "(gem only for r6)")
+    if stage not in STAGE_CHANNELS or pool not in POOLS:
+        raise ModelLoadError(f"unknown image feature part {name!r}; known: <{'|'.join(STAGE_CHANNELS)}>_<{'|'.join(POOLS)}>")
     return STAGE_CHANNELS[stage]
 
 
@@ -148,18 +146,7 @@ class ImageBackbone:
         out = []
         for name in self.parts:
             stage, _, pool = name.partition("_")
-            m = maps[stage]
-            if pool == "mean":
-                out.append(m.mean(dim=(2, 3)))
-            elif pool == "max":
-                out.append(m.amax(dim=(2, 3)))
-            elif pool == "gem":
-                out.append(m.clamp(min=1e-6).pow(3).mean(dim=(2, 3)).pow(1 / 3))
-            else:
-                h, w = m.shape[2], m.shape[3]
-                center = m[:, :, h // 4:h - h // 4, w // 4:w - w // 4]
-                csum, n_c = center.sum(dim=(2, 3)), center.shape[2] * center.shape[3]
-                out.append(csum / n_c if pool == "center" else (m.sum(dim=(2, 3)) - csum) / (h * w - n_c))
+            out.append(maps[stage].mean(dim=(2, 3)) if pool == "mean" else maps[stage].amax(dim=(2, 3)))
         return torch.cat(out, dim=1)
 
     def features(self, images: Sequence[Image.Image], views: Sequence[int] = (0,), batch_size: int = 16) -> np.ndarray:

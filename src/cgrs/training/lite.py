@@ -99,10 +99,10 @@ class FeatureCache:
                     break
                 out[i, j] = np.concatenate([stored[p] for p in parts])
         model = backbone() if todo else None
+        bounds = np.cumsum([0] + [part_channels(p) for p in parts])
         for start in range(0, len(todo), batch_size):
             rows = todo[start:start + batch_size]
             feats = model.features([load_image(paths[i]) for i in rows], views)
-            bounds = np.cumsum([0] + [part_channels(p) for p in parts])
             for j, i in enumerate(rows):
                 out[i] = feats[j].astype(np.float16)
                 for vi, view in enumerate(views):
@@ -294,7 +294,6 @@ def train_heads(train: SplitData, cfg: LiteTrainConfig, progress: Progress | Non
             image_tower.std.copy_(flat_images.std(0).clamp(min=1e-4))
             text_tower.mean.copy_(texts.mean(0))
             text_tower.std.copy_(texts.std(0).clamp(min=1e-4))
-            heads.logit_scale[member] = math.log(1.0 / cfg.temperature)
         scale = torch.nn.Parameter(torch.tensor(math.log(1.0 / cfg.temperature)), requires_grad=cfg.learn_temperature)
         params = list(image_tower.named_parameters()) + list(text_tower.named_parameters())
         groups_ = [{"params": [p for _, p in params if p.ndim > 1], "weight_decay": cfg.weight_decay},
