@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: setup demo test test-fast bench chromium clean
+.PHONY: setup demo test test-fast lint bench chromium clean
 
 $(STAMP): requirements.txt pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -24,7 +24,10 @@ chromium:
 	  (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null) \
 	  || echo "chromium could not be installed: the browser test will be skipped"; fi
 
-test: $(STAMP) chromium
+lint: $(STAMP)
+	$(BIN)/ruff check src tests bench
+
+test: $(STAMP) chromium lint
 	$(BIN)/python -m pytest -q
 
 test-fast: $(STAMP)

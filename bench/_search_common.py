@@ -11,6 +11,7 @@ from typing import Callable
 
 import numpy as np
 
+
 def software() -> str:
     """Library versions and thread counts: a line for the results."""
     import torch

@@ -17,7 +17,6 @@ from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
-from common import ucm_split_args, write_section
 
 from cgrs.data import read_captions_jsonl
 from cgrs.data.readers import normalize_sentence
@@ -25,7 +24,7 @@ from cgrs.fusion import fuse
 from cgrs.metrics.ceiling import strict_ceiling
 from cgrs.pipeline import Pipeline, PipelineConfig
 from cgrs.pipeline.evaluate import prepare
-
+from common import ucm_split_args, write_section
 
 
 def image_classes(data_dir: Path, dataset) -> list[str]:

@@ -27,10 +27,9 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 sys.path.insert(0, str(HERE))
-from common import write_section  # noqa: E402
-
 from cgrs.captioners import CAPTIONERS, CaptionStore, run_captioner  # noqa: E402
 from cgrs.data.dataset import GalleryImage  # noqa: E402
+from common import write_section  # noqa: E402
 
 UCM = ROOT.parent / "shared" / "data" / "ucm_captions" / "images"
 

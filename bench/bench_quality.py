@@ -9,11 +9,10 @@ import tempfile
 import time
 from pathlib import Path
 
-from common import REPO, RESULTS, ucm_split_args, write_section
-
 from cgrs.data import read_captions_jsonl
 from cgrs.metrics import sampling_error
 from cgrs.pipeline import Pipeline, PipelineConfig, evaluate, sweep_alpha
+from common import REPO, RESULTS, ucm_split_args, write_section
 
 PUBLISHED = {"R@1": 19.3, "R@5": 64.9, "R@10": 94.3}
 TARGET_COARSE = {"R@1": 16.0, "R@5": 60.0, "R@10": 88.0}

@@ -20,12 +20,11 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _search_common import load_average, random_gallery, software, table, timeit  # noqa: E402
-from common import write_section  # noqa: E402
-
 from cgrs.data.dataset import GalleryImage  # noqa: E402
 from cgrs.index import ExactIndex  # noqa: E402
 from cgrs.pipeline import Pipeline, PipelineConfig  # noqa: E402
 from cgrs.pipeline.core import GalleryIndex  # noqa: E402
+from common import write_section  # noqa: E402
 
 N, D, D_TEXT, TOP_K, N_QUERIES = 51_355, 256, 384, 20, 1000
 

@@ -22,10 +22,9 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _search_common import load_average, random_gallery, software, table, timeit  # noqa: E402
-from common import write_section  # noqa: E402
-
 from cgrs.index import ExactIndex  # noqa: E402
 from cgrs.index.exact import DEFAULT_GALLERY_BLOCK, DEFAULT_QUERY_BATCH  # noqa: E402
+from common import write_section  # noqa: E402
 
 K = 10
 

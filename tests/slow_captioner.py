@@ -10,7 +10,7 @@ import sys
 import time
 from pathlib import Path
 
-from cgrs.captioners import CaptionOutcome, Captioner, CaptionStore, run_captioner
+from cgrs.captioners import Captioner, CaptionOutcome, CaptionStore, run_captioner
 from cgrs.data import GalleryImage
 
 

@@ -6,7 +6,7 @@ import sys
 import time
 from pathlib import Path
 
-from cgrs.captioners import CaptionJob, CaptionOutcome, Captioner, CaptionStore, prompt_hash, run_captioner
+from cgrs.captioners import Captioner, CaptionOutcome, CaptionStore, prompt_hash, run_captioner
 from cgrs.data import GalleryImage
 
 HERE = Path(__file__).resolve().parent

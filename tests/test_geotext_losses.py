@@ -8,10 +8,19 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from cgrs.training.losses import (LossWeights, box_losses, itc_loss, itm_loss_from_logits, matching_loss,
-                                  relation_class, relation_targets, sample_hard_negatives, spatial_loss,
-                                  spatial_loss_from_scores, total_loss)
-
+from cgrs.training.losses import (
+    LossWeights,
+    box_losses,
+    itc_loss,
+    itm_loss_from_logits,
+    matching_loss,
+    relation_class,
+    relation_targets,
+    sample_hard_negatives,
+    spatial_loss,
+    spatial_loss_from_scores,
+    total_loss,
+)
 from test_geotext_helpers import make_train_folder, one_thread, tiny_model, tokenizer  # noqa: F401
 
 E = math.e

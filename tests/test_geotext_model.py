@@ -16,12 +16,17 @@ from PIL import Image
 from cgrs.encoders import ENCODERS, RESCORERS
 from cgrs.encoders.geotext import checkpoint as ckpt
 from cgrs.encoders.geotext.config import CLIP_MEAN, CLIP_STD, GeoTextConfig
-from cgrs.encoders.geotext.evaluate import (itc_topk, itm_score_matrix_i2t, itm_score_matrix_t2i,
-                                            official_building_groups, official_recalls, true_building_groups)
+from cgrs.encoders.geotext.evaluate import (
+    itc_topk,
+    itm_score_matrix_i2t,
+    itm_score_matrix_t2i,
+    official_building_groups,
+    official_recalls,
+    true_building_groups,
+)
 from cgrs.encoders.geotext.model import GeoTextModel, roi_align
 from cgrs.encoders.geotext.preprocess import ImageTransform, pre_caption
 from cgrs.errors import DataError, ModelLoadError
-
 from test_geotext_helpers import MANIFEST, minilm_dir, one_thread, save_tiny_checkpoint, tiny_model  # noqa: F401
 
 

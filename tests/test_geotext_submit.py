@@ -8,7 +8,6 @@ import pytest
 
 from cgrs.errors import DataError
 from cgrs.submit import make_submission, submission_query_id, validate_submission, write_submission, zip_submission
-
 from test_geotext_helpers import make_robosense_folder, minilm_dir, one_thread, save_tiny_checkpoint  # noqa: F401
 
 IDS = [f"image_{n:08x}" for n in range(12)]

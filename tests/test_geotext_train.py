@@ -11,7 +11,6 @@ from cgrs.encoders import ENCODERS
 from cgrs.errors import DataError
 from cgrs.training.geotext import GeoTextTrainConfig, linear_schedule, train_geotext
 from cgrs.training.geotext_data import EpochSampler, read_train_json
-
 from test_geotext_helpers import make_train_folder, minilm_dir, one_thread, save_tiny_checkpoint  # noqa: F401
 
 

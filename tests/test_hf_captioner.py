@@ -16,8 +16,8 @@ from PIL import Image
 
 from cgrs.captioners import CAPTIONERS, CaptionStore, run_captioner
 from cgrs.captioners.hf_vlm import TransformersCaptioner
-from cgrs.captioners.runner import CaptionAbort
 from cgrs.captioners.prompts import PAPER_PROMPT, prompt_hash
+from cgrs.captioners.runner import CaptionAbort
 from cgrs.data.dataset import GalleryImage
 from cgrs.errors import DataError, ModelLoadError
 

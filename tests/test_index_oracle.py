@@ -17,9 +17,9 @@ import pytest
 
 from cgrs.data.dataset import GalleryImage
 from cgrs.encoders import ENCODERS, DualEncoder, l2_normalize
+from cgrs.errors import DataError
 from cgrs.index import INDEXES, ExactIndex, build_cached, check_recall, exact_search, recall_at_k
 from cgrs.index.faiss_index import default_nlist, hnsw_params, ivf_params, search_options
-from cgrs.errors import DataError
 from cgrs.pipeline import Pipeline, PipelineConfig
 
 K = 10

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from cgrs.data.dataset import GalleryImage
-from cgrs.index import INDEXES, EmbeddingStore, ExactIndex, exact_search
+from cgrs.index import EmbeddingStore, ExactIndex, exact_search
 from cgrs.index import cache as index_cache
 from cgrs.index import store as store_module
 from cgrs.pipeline import Pipeline, PipelineConfig

@@ -112,8 +112,8 @@ def _tiny_dataset(tmp_path: Path) -> Path:
 
 @pytest.mark.slow
 def test_short_training_run_writes_a_loadable_model_and_caches_features(tmp_path):
-    from cgrs.captioners.retrieval import RetrievalCaptioner
     from cgrs.captioners.base import CaptionJob
+    from cgrs.captioners.retrieval import RetrievalCaptioner
     from cgrs.data import content_hash
     from cgrs.training.lite import LiteTrainConfig, train_lite
 

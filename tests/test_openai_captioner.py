@@ -17,13 +17,12 @@ import pytest
 from PIL import Image
 
 sys.path.insert(0, str(Path(__file__).parent))
-from fake_openai_server import FakeOpenAIServer, digest_of  # noqa: E402
-
 from cgrs.captioners import CAPTIONERS, CaptionStore, run_captioner  # noqa: E402
 from cgrs.captioners.openai_api import OpenAICaptioner, gpt4o_image_tokens, image_data_url  # noqa: E402
 from cgrs.captioners.runner import CaptionAbort, Price, add_cost, load_price_table, plan_captioning, price_for  # noqa: E402
 from cgrs.data.dataset import GalleryImage  # noqa: E402
 from cgrs.errors import DataError  # noqa: E402
+from fake_openai_server import FakeOpenAIServer, digest_of  # noqa: E402
 
 pytest.importorskip("openai")
 

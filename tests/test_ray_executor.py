@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cgrs.captioners import CAPTIONERS, CaptionOutcome, Captioner, CaptionStore
+from cgrs.captioners import CAPTIONERS, Captioner, CaptionOutcome, CaptionStore
 from cgrs.captioners.prompts import PAPER_PROMPT
 from cgrs.data.dataset import GalleryImage
 from cgrs.data.images import load_image

@@ -26,7 +26,7 @@ def test_sentence_relevance_normalises_case_and_punctuation(tmp_path, demo_dir):
     (tmp_path / "b.jpg").write_bytes(image.read_bytes())
     lines = [{"image": "a.jpg", "captions": ["A red roof ."], "split": "val"},
              {"image": "b.jpg", "captions": ["a  red roof", "something else"], "split": "val"}]
-    (tmp_path / "captions.jsonl").write_text("\n".join(json.dumps(l) for l in lines) + "\n")
+    (tmp_path / "captions.jsonl").write_text("\n".join(json.dumps(line) for line in lines) + "\n")
     data = read_captions_jsonl(tmp_path, split="val")
     assert normalize_sentence("A red roof .") == normalize_sentence("a  red roof") == "a red roof"
     assert data.relevance["sentence"][0] == {"a", "b"}

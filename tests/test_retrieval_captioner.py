@@ -11,8 +11,7 @@ from PIL import Image
 
 from cgrs.captioners import CAPTIONERS, PAPER_PROMPT
 from cgrs.captioners.base import CaptionJob
-from cgrs.captioners.retrieval import (ReferenceSet, RetrievalCaptioner, RetrievalSettings, make_reference,
-                                       transfer_captions)
+from cgrs.captioners.retrieval import ReferenceSet, RetrievalCaptioner, RetrievalSettings, make_reference, transfer_captions
 from cgrs.data import content_hash
 from cgrs.errors import ModelLoadError
 

@@ -17,7 +17,7 @@ import pytest
 pytest.importorskip("fastapi")
 pytest.importorskip("uvicorn")
 
-from cgrs.captioners import CAPTIONERS, CaptionOutcome, Captioner  # noqa: E402
+from cgrs.captioners import CAPTIONERS, Captioner, CaptionOutcome  # noqa: E402
 from cgrs.data import open_dataset  # noqa: E402
 from cgrs.fusion import fuse  # noqa: E402
 from cgrs.pipeline import Pipeline, PipelineConfig  # noqa: E402

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import pytest
 
-from cgrs.captioners import CAPTIONERS, CaptionOutcome, Captioner
+from cgrs.captioners import CAPTIONERS, Captioner, CaptionOutcome
 
 CHROMIUM = Path("/usr/bin/chromium")
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",

@@ -1,7 +1,7 @@
 """Stage-2 captioners (registry ``CAPTIONERS``), the caption store and the runner."""
 
 from ..registry import import_backends
-from .base import CAPTIONERS, CaptionJob, CaptionOutcome, Captioner
+from .base import CAPTIONERS, Captioner, CaptionJob, CaptionOutcome
 from .prompts import PAPER_PROMPT, prompt_hash, resolve_prompt
 from .runner import CaptionRunReport, run_captioner
 from .store import CaptionStore

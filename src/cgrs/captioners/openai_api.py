@@ -30,7 +30,7 @@ from typing import Any
 
 from ..data.images import load_image
 from ..errors import ImageLoadError
-from .base import CAPTIONERS, CaptionJob, CaptionOutcome, Captioner
+from .base import CAPTIONERS, Captioner, CaptionJob, CaptionOutcome
 from .options import config_from_options
 from .prompts import PAPER_MAX_TOKENS, PAPER_PROMPT
 from .ratelimit import WindowLimiter

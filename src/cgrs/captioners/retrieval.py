@@ -31,7 +31,7 @@ import numpy as np
 from ..data.images import load_image
 from ..encoders.base import l2_normalize
 from ..errors import CgrsError, ModelLoadError
-from .base import CAPTIONERS, CaptionJob, CaptionOutcome, Captioner, EmbeddingLookup
+from .base import CAPTIONERS, Captioner, CaptionJob, CaptionOutcome, EmbeddingLookup
 from .prompts import PAPER_PROMPT
 
 DEFAULT_REFERENCE_DIR = Path(__file__).resolve().parent.parent / "assets" / "reference"
@@ -93,7 +93,7 @@ class ReferenceSet:
         return self.meta
 
     @classmethod
-    def load(cls, folder: str | Path) -> "ReferenceSet":
+    def load(cls, folder: str | Path) -> ReferenceSet:
         folder = Path(folder)
         missing = [name for name in REFERENCE_FILES if not (folder / name).is_file()]
         if missing:

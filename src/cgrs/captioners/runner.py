@@ -5,14 +5,15 @@ from __future__ import annotations
 
 import asyncio
 import json
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Iterable, Sequence
 
+import tomllib
+
 from ..data.dataset import GalleryImage
 from ..errors import CgrsError, DataError
-from .base import CaptionJob, CaptionOutcome, Captioner
+from .base import Captioner, CaptionJob, CaptionOutcome
 from .store import CaptionStore
 
 Progress = Callable[[int], None]

@@ -61,7 +61,7 @@ class CaptionStore:
         with self._lock:
             self._db.close()
 
-    def __enter__(self) -> "CaptionStore":
+    def __enter__(self) -> CaptionStore:
         return self
 
     def __exit__(self, *exc) -> None:

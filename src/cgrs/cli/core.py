@@ -10,12 +10,37 @@ from typing import Annotated, Optional
 import typer
 from rich.table import Table
 
-from ..pipeline import Pipeline, evaluate as run_evaluate, prepare, score, sweep_alpha as run_sweep
+from ..pipeline import Pipeline
+from ..pipeline import evaluate as run_evaluate
+from ..pipeline import sweep_alpha as run_sweep
 from .app import app
-from .common import (AlphaOpt, CacheOpt, CaptionerOpt, ConfigOpt, DataOpt, DeviceOpt, EncoderOpt, ExecutorOpt,
-                     ImageRootOpt, IndexOpt, KItmOpt, NormOpt, OffByOneOpt, PoolingOpt, PromptOpt, QueriesOpt,
-                     RescorerOpt, SplitOpt, TextEncoderOpt, TopKOpt, build_config, console, load_dataset, out,
-                     progress_bars)
+from .common import (
+    AlphaOpt,
+    CacheOpt,
+    CaptionerOpt,
+    ConfigOpt,
+    DataOpt,
+    DeviceOpt,
+    EncoderOpt,
+    ExecutorOpt,
+    ImageRootOpt,
+    IndexOpt,
+    KItmOpt,
+    NormOpt,
+    OffByOneOpt,
+    PoolingOpt,
+    PromptOpt,
+    QueriesOpt,
+    RescorerOpt,
+    SplitOpt,
+    TextEncoderOpt,
+    TopKOpt,
+    build_config,
+    console,
+    load_dataset,
+    out,
+    progress_bars,
+)
 
 
 def _pipeline(config, **flags) -> Pipeline:
@@ -179,7 +204,7 @@ def _ks(ks: str) -> tuple[int, ...]:
     try:
         values = tuple(int(k) for k in ks.split(",") if k.strip())
     except ValueError:
-        raise typer.BadParameter(f"--ks must be comma-separated integers, got {ks!r}")
+        raise typer.BadParameter(f"--ks must be comma-separated integers, got {ks!r}") from None
     if not values or min(values) < 1:
         raise typer.BadParameter("--ks must list positive integers")
     return values

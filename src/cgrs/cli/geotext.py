@@ -17,8 +17,24 @@ from ..errors import DataError
 from ..pipeline import Pipeline
 from ..submit import TOP_K, make_submission, validate_submission
 from .app import app
-from .common import (AlphaOpt, CacheOpt, CaptionerOpt, ConfigOpt, DeviceOpt, EncoderOpt, IndexOpt, KItmOpt, NormOpt,
-                     PromptOpt, RescorerOpt, TextEncoderOpt, TopKOpt, build_config, out, progress_bars)
+from .common import (
+    AlphaOpt,
+    CacheOpt,
+    CaptionerOpt,
+    ConfigOpt,
+    DeviceOpt,
+    EncoderOpt,
+    IndexOpt,
+    KItmOpt,
+    NormOpt,
+    PromptOpt,
+    RescorerOpt,
+    TextEncoderOpt,
+    TopKOpt,
+    build_config,
+    out,
+    progress_bars,
+)
 
 StageOpt = Annotated[str, typer.Option("--stage", help="final: caption-reranked; coarse: stage 1 (plus the rescorer if set)")]
 

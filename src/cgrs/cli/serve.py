@@ -9,9 +9,30 @@ import typer
 
 from ..pipeline import Pipeline
 from .app import app
-from .common import (AlphaOpt, CacheOpt, CaptionerOpt, ConfigOpt, DataOpt, DeviceOpt, EncoderOpt, ImageRootOpt, IndexOpt,
-                     KItmOpt, NormOpt, PoolingOpt, PromptOpt, QueriesOpt, RescorerOpt, SplitOpt, TextEncoderOpt, TopKOpt,
-                     build_config, console, load_dataset, progress_bars)
+from .common import (
+    AlphaOpt,
+    CacheOpt,
+    CaptionerOpt,
+    ConfigOpt,
+    DataOpt,
+    DeviceOpt,
+    EncoderOpt,
+    ImageRootOpt,
+    IndexOpt,
+    KItmOpt,
+    NormOpt,
+    PoolingOpt,
+    PromptOpt,
+    QueriesOpt,
+    RescorerOpt,
+    SplitOpt,
+    TextEncoderOpt,
+    TopKOpt,
+    build_config,
+    console,
+    load_dataset,
+    progress_bars,
+)
 
 
 @app.command()

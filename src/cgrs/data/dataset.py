@@ -68,7 +68,7 @@ class Dataset:
                 out[row].append(q)
         return out
 
-    def subset(self, max_images: int | None = None, max_queries: int | None = None) -> "Dataset":
+    def subset(self, max_images: int | None = None, max_queries: int | None = None) -> Dataset:
         """A smaller dataset for quick runs: the first images and the queries relevant to them."""
         images = self.images[:max_images] if max_images else self.images
         kept = {image.image_id for image in images}

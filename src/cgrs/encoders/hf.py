@@ -13,7 +13,7 @@ from ..errors import ModelLoadError
 from .base import ENCODERS, DualEncoder, l2_normalize
 
 
-def _features(output) -> "torch.Tensor":  # noqa: F821
+def _features(output) -> torch.Tensor:  # noqa: F821
     """transformers 5 returns a ModelOutput from get_*_features (embedding in pooler_output); 4.x a tensor."""
     if hasattr(output, "pooler_output") and output.pooler_output is not None:
         return output.pooler_output
@@ -56,7 +56,7 @@ class HFDualEncoder(DualEncoder):
         self.text_batch_size = text_batch_size
         config = self.model.config
         self.max_length = max_length or getattr(getattr(config, "text_config", config), "max_position_embeddings", 77)
-        self.dim = int(getattr(config, "projection_dim", 0) or getattr(getattr(config, "text_config", config), "hidden_size"))
+        self.dim = int(getattr(config, "projection_dim", 0) or getattr(config, "text_config", config).hidden_size)
         # SigLIP is trained with max_length padding; CLIP with dynamic padding.
         self._padding = "max_length" if "siglip" in type(self.model).__name__.lower() else True
         self.id = f"hf:{_weights_fingerprint(model)}"

@@ -225,7 +225,7 @@ class LiteHeadConfig:
     views: list[int] = field(default_factory=lambda: [0])  # dihedral views averaged at encoding time
 
     @classmethod
-    def from_dict(cls, data: dict) -> "LiteHeadConfig":
+    def from_dict(cls, data: dict) -> LiteHeadConfig:
         known = {k: v for k, v in data.items() if k in cls.__dataclass_fields__}
         return cls(**known)
 

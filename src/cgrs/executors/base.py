@@ -26,19 +26,19 @@ class Executor(ABC):
     name: str
 
     @abstractmethod
-    def embed(self, pipeline: "Pipeline", images: Sequence["GalleryImage"], progress: Progress | None = None) -> int:
+    def embed(self, pipeline: Pipeline, images: Sequence[GalleryImage], progress: Progress | None = None) -> int:
         """Fill the embedding store for ``images``."""
 
     @abstractmethod
-    def caption(self, pipeline: "Pipeline", images: Sequence["GalleryImage"],
-                progress: Progress | None = None) -> "CaptionRunReport":
+    def caption(self, pipeline: Pipeline, images: Sequence[GalleryImage],
+                progress: Progress | None = None) -> CaptionRunReport:
         """Fill the caption store for ``images`` (each distinct image once)."""
 
 
 EXECUTORS: Registry[Executor] = Registry("executor")
 
 
-def executor_for(pipeline: "Pipeline") -> Executor:
+def executor_for(pipeline: Pipeline) -> Executor:
     """The executor a pipeline's config names (``executor``, ``executor_options``)."""
     return EXECUTORS.create(pipeline.config.executor, **pipeline.config.executor_options)
 

@@ -25,7 +25,7 @@ class LocalExecutor(Executor):
     def __init__(self, **_ignored) -> None:
         pass
 
-    def embed(self, pipeline: "Pipeline", images: Sequence["GalleryImage"], progress: Progress | None = None) -> int:
+    def embed(self, pipeline: Pipeline, images: Sequence[GalleryImage], progress: Progress | None = None) -> int:
         from ..pipeline.core import load_images
 
         keys = [image.key for image in images]
@@ -36,8 +36,8 @@ class LocalExecutor(Executor):
 
         return pipeline.embedding_store.fill(keys, compute, batch=pipeline.config.image_batch_size, progress=progress)
 
-    def caption(self, pipeline: "Pipeline", images: Sequence["GalleryImage"],
-                progress: Progress | None = None) -> "CaptionRunReport":
+    def caption(self, pipeline: Pipeline, images: Sequence[GalleryImage],
+                progress: Progress | None = None) -> CaptionRunReport:
         from ..captioners import run_captioner
 
         return run_captioner(pipeline.captioner, images, pipeline.caption_store, progress)

@@ -57,7 +57,7 @@ class RayOptions:
     flush_s: float | None = None         # write a shard at least this often (default: the store's, 10 s)
 
     @classmethod
-    def parse(cls, options: dict[str, Any]) -> "RayOptions":
+    def parse(cls, options: dict[str, Any]) -> RayOptions:
         known = {f.name for f in fields(cls)}
         unknown = sorted(set(options) - known)
         if unknown:
@@ -309,12 +309,12 @@ class RayExecutor(Executor):
             raise
 
     @staticmethod
-    def _config(pipeline: "Pipeline", **updates: Any) -> dict:
+    def _config(pipeline: Pipeline, **updates: Any) -> dict:
         config = pipeline.config.model_copy(update={"executor": "local", "executor_options": {}, **updates})
         return config.model_dump(mode="json")
 
     # stages ---------------------------------------------------------------------------------------------
-    def embed(self, pipeline: "Pipeline", images: Sequence["GalleryImage"], progress: Progress | None = None) -> int:
+    def embed(self, pipeline: Pipeline, images: Sequence[GalleryImage], progress: Progress | None = None) -> int:
         keys = [image.key for image in images]
         store = pipeline.embedding_store
         todo = store.pending_positions(keys)
@@ -341,8 +341,8 @@ class RayExecutor(Executor):
                     progress(len(fresh))
         return len(todo)
 
-    def caption(self, pipeline: "Pipeline", images: Sequence["GalleryImage"],
-                progress: Progress | None = None) -> "CaptionRunReport":
+    def caption(self, pipeline: Pipeline, images: Sequence[GalleryImage],
+                progress: Progress | None = None) -> CaptionRunReport:
         from ..captioners.base import CaptionOutcome
         from ..captioners.runner import CaptionRunReport, jobs_for, pending_jobs
 

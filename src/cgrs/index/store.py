@@ -239,7 +239,7 @@ class EmbeddingStore:
         return len(keys)
 
     @contextlib.contextmanager
-    def writer(self, shard_rows: int | None = None, flush_s: float | None = None) -> Iterator["ShardWriter"]:
+    def writer(self, shard_rows: int | None = None, flush_s: float | None = None) -> Iterator[ShardWriter]:
         """A buffered writer: ``add`` batches, a shard is written every ``shard_rows`` rows or ``flush_s``
         seconds, and whatever is buffered is written on exit (also when the block raises)."""
         writer = ShardWriter(self, shard_rows or self.shard_rows, self.flush_s if flush_s is None else flush_s)

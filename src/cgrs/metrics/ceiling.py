@@ -49,7 +49,7 @@ def strict_ceiling(dataset: Dataset, ks: Sequence[int] = DEFAULT_KS, direction: 
         return {int(k): 100.0 * sum(min(1.0, k / m) for m in sizes) / len(sizes) for k in ks}
     if direction == "i2t":
         own: dict[str, list[str]] = defaultdict(list)
-        for q, query in enumerate(dataset.queries):
+        for query in dataset.queries:
             own[query.source_image].append(normalize_sentence(query.text))
         copies = {text: len(qs) for text, qs in groups.items()}
         images = [image.image_id for image in dataset.images if own.get(image.image_id)]

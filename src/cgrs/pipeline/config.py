@@ -60,7 +60,7 @@ class PipelineConfig(BaseModel):
         return "minmax" if self.rescorer else "none"
 
     @classmethod
-    def load(cls, path: str | Path | None = None, **overrides: Any) -> "PipelineConfig":
+    def load(cls, path: str | Path | None = None, **overrides: Any) -> PipelineConfig:
         """Values from a TOML file (top level or a ``[pipeline]`` table), then ``overrides`` that are not None."""
         values: dict[str, Any] = {}
         if path is not None:

@@ -16,8 +16,8 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from ..captioners import CAPTIONERS, CaptionRunReport, CaptionStore, Captioner, resolve_prompt, run_captioner
-from ..data.dataset import Dataset, GalleryImage
+from ..captioners import CAPTIONERS, Captioner, CaptionRunReport, CaptionStore, resolve_prompt
+from ..data.dataset import GalleryImage
 from ..data.images import load_image
 from ..encoders import ENCODERS, RESCORERS, DualEncoder, Rescorer
 from ..fusion import fuse

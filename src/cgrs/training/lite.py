@@ -14,7 +14,6 @@ unless told not to, rebuilds the retrieval captioner's reference set from the sa
 from __future__ import annotations
 
 import hashlib
-import json
 import math
 import platform
 import time
@@ -26,9 +25,22 @@ import numpy as np
 
 from ..data.images import load_image
 from ..data.readers import normalize_sentence, read_captions_jsonl
-from ..encoders.lite import (DEFAULT_IMAGE_PARTS, IMAGE_SIZE, TEXT_PARTS, TEXT_SPEC, ImageBackbone, LiteEncoder,
-                             LiteHeadConfig, TextBackbone, build_heads, part_channels, part_slices, round_to_storage,
-                             save_heads, STORAGE_DTYPE)
+from ..encoders.lite import (
+    DEFAULT_IMAGE_PARTS,
+    IMAGE_SIZE,
+    STORAGE_DTYPE,
+    TEXT_PARTS,
+    TEXT_SPEC,
+    ImageBackbone,
+    LiteEncoder,
+    LiteHeadConfig,
+    TextBackbone,
+    build_heads,
+    part_channels,
+    part_slices,
+    round_to_storage,
+    save_heads,
+)
 from ..errors import DataError
 from ..metrics import recall_from_scores, sampling_error
 from ..metrics.ceiling import strict_ceiling
@@ -187,7 +199,7 @@ class SplitData:
     image_groups: list[set[int]]       # sentence ids of each image
     views: list[int] = field(default_factory=lambda: [0])   # the dihedral view of each image_feats column
 
-    def with_views(self, views: Sequence[int]) -> "SplitData":
+    def with_views(self, views: Sequence[int]) -> SplitData:
         """The same split restricted to some of its views."""
         cols = [self.views.index(v) for v in views]
         return SplitData(**{**self.__dict__, "image_feats": self.image_feats[:, cols], "views": list(views)})
@@ -375,7 +387,7 @@ def _card(cfg: LiteTrainConfig, result: dict) -> str:
         "",
         "## Data",
         "",
-        f"UCM-Captions (Qu et al. 2016; UC Merced Land Use images, Yang & Newsam 2010), captions JSONL at",
+        "UCM-Captions (Qu et al. 2016; UC Merced Land Use images, Yang & Newsam 2010), captions JSONL at",
         f"`{cfg.data}`: split `{cfg.train_split}` ({result['train_images']} images, {result['train_captions']} captions) "
         f"for training, split `{cfg.val_split}` for the numbers below. Research use; no explicit licence.",
         "",

@@ -50,7 +50,7 @@ class _YamlSeq(list):
 
 
 class _YamlFloat(float):
-    def __new__(cls, *args: Any, **kwargs: Any) -> "_YamlFloat":
+    def __new__(cls, *args: Any, **kwargs: Any) -> _YamlFloat:
         return super().__new__(cls, *args[:1])
 
     def __setstate__(self, state: Any) -> None:
@@ -58,7 +58,7 @@ class _YamlFloat(float):
 
 
 class _YamlInt(int):
-    def __new__(cls, *args: Any, **kwargs: Any) -> "_YamlInt":
+    def __new__(cls, *args: Any, **kwargs: Any) -> _YamlInt:
         return super().__new__(cls, *args[:1])
 
     def __setstate__(self, state: Any) -> None:
@@ -66,7 +66,7 @@ class _YamlInt(int):
 
 
 class _YamlStr(str):
-    def __new__(cls, *args: Any, **kwargs: Any) -> "_YamlStr":
+    def __new__(cls, *args: Any, **kwargs: Any) -> _YamlStr:
         return super().__new__(cls, *args[:1])
 
     def __setstate__(self, state: Any) -> None:
@@ -76,7 +76,7 @@ class _YamlStr(str):
 class _YamlInert:
     """Stands in for ruamel's comment/format/mark objects: keeps nothing, runs nothing."""
 
-    def __new__(cls, *args: Any, **kwargs: Any) -> "_YamlInert":
+    def __new__(cls, *args: Any, **kwargs: Any) -> _YamlInert:
         return object.__new__(cls)
 
     def __init__(self, *args: Any, **kwargs: Any) -> None:

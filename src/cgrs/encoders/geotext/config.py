@@ -95,11 +95,11 @@ class GeoTextConfig:
         return self.vision.image_res
 
     @classmethod
-    def official(cls) -> "GeoTextConfig":
+    def official(cls) -> GeoTextConfig:
         return cls()
 
     @classmethod
-    def tiny(cls, vocab_size: int = 30522, image_res: int = 32, dropout: float = 0.0) -> "GeoTextConfig":
+    def tiny(cls, vocab_size: int = 30522, image_res: int = 32, dropout: float = 0.0) -> GeoTextConfig:
         """A few-thousand-parameter body (plus the vocab embedding) with every official part present."""
         return cls(
             vision=SwinConfig(image_res=image_res, patch_size=4, embed_dim=16, depths=(2, 2), num_heads=(1, 2),
@@ -120,7 +120,7 @@ class GeoTextConfig:
         return data
 
     @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> "GeoTextConfig":
+    def from_dict(cls, data: dict[str, Any]) -> GeoTextConfig:
         def pick(kind, values: dict[str, Any]):
             known = {f.name for f in fields(kind)}
             unknown = sorted(set(values) - known)

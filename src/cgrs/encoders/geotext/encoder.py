@@ -167,7 +167,7 @@ class GeoTextEncoder(DualEncoder):
                 out.append(rt.model.text_feat(rt.model.embed_text(ids, mask)).float().cpu().numpy())
         return np.concatenate(out) if out else np.zeros((0, self.dim), np.float32)
 
-    def rescorer(self, batch_size: int = 64, token_cache: int = 512) -> "GeoTextRescorer":
+    def rescorer(self, batch_size: int = 64, token_cache: int = 512) -> GeoTextRescorer:
         """The ITM rescorer on the same loaded weights."""
         return GeoTextRescorer(self.runtime, batch_size, token_cache)
 
