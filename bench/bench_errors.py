@@ -19,9 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from cgrs.data import read_captions_jsonl
-from cgrs.data.readers import normalize_sentence
-from cgrs.fusion import fuse
-from cgrs.metrics.ceiling import strict_ceiling
+from cgrs.metrics.ceiling import ceiling_shares, strict_ceiling
 from cgrs.pipeline import Pipeline, PipelineConfig
 from cgrs.pipeline.evaluate import prepare
 from common import ucm_split_args, write_section
@@ -40,11 +38,12 @@ def image_classes(data_dir: Path, dataset) -> list[str]:
 
 
 def per_query_ceiling(dataset) -> np.ndarray:
-    """Best reachable strict R@1 of each query: 1 / (gallery images whose captions hold its sentence)."""
-    holders: dict[str, set[str]] = defaultdict(set)
-    for query in dataset.queries:
-        holders[normalize_sentence(query.text)].add(query.source_image)
-    return np.array([1.0 / len(holders[normalize_sentence(q.text)]) for q in dataset.queries])
+    """Each query's share of the maximum achievable strict R@1 (``cgrs.metrics.ceiling.ceiling_shares``).
+
+    For each sentence the best system ranks first the image with the most copies of it; its mean over
+    any set of queries (a class) is that set's share of the maximum.
+    """
+    return ceiling_shares(dataset, 1)
 
 
 def breakdown(top1: np.ndarray, own: np.ndarray, classes: np.ndarray) -> dict[str, float]:
@@ -62,10 +61,9 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as cache:
         pipe = Pipeline(PipelineConfig(cache_dir=Path(cache)))
         prep = prepare(pipe, data, directions=("text_to_image",))
-        cfg = pipe.config
-        final = fuse(prep.t2i.coarse, prep.t2i_sem, cfg.alpha, cfg.resolved_normalization())
-        reranked = np.take_along_axis(prep.t2i.rows, np.argsort(-final, axis=1, kind="stable"), axis=1)
-        stages = {"coarse": prep.t2i_itc.rows[:, 0], f"reranked (alpha {cfg.alpha})": reranked[:, 0]}
+        fusion = pipe.fusion_settings()
+        reranked = prep.rank_t2i(fusion.alpha, fusion.normalization).rows
+        stages = {"coarse": prep.t2i_itc.rows[:, 0], f"reranked (alpha {fusion.alpha})": reranked[:, 0]}
         encoder_id, captioner_id = pipe.encoder.id, pipe.captioner.id
     ceiling = strict_ceiling(data, (1,))[1]
     assert abs(100 * per_query_ceiling(data).mean() - ceiling) < 1e-6
@@ -78,7 +76,7 @@ def main() -> None:
     per_class: dict[str, list[int]] = defaultdict(list)
     for q, row in enumerate(own):
         per_class[classes[row]].append(q)
-    table = ["| class | queries | R@1 coarse | R@1 reranked | top-1 in class (coarse) | strict ceiling R@1 |",
+    table = ["| class | queries | R@1 coarse | R@1 reranked | top-1 in class (coarse) | max. achievable R@1 |",
              "|---|---|---|---|---|---|"]
     coarse1, rerank1 = stages["coarse"], list(stages.values())[1]
     for name in sorted(per_class):
@@ -90,7 +88,7 @@ def main() -> None:
     body = "\n".join([
         f"Embedded default (encoder `{encoder_id}`, captioner `{captioner_id}`), {len(data.queries)} queries, "
         f"{len(data.images)} images, {len(per_class)} classes; strict protocol, text-to-image, rank 1. "
-        f"The strict ceiling R@1 is {ceiling:.2f} (duplicate captions).",
+        f"The maximum achievable strict R@1 is {ceiling:.2f} (duplicate captions).",
         "", *rows, "",
         "Nearly every miss is another image of the right class: stage 1 already finds the class, and what is "
         "left is instance detail inside it. Caption transfer gives an image the captions of similar *training* "

@@ -1,6 +1,7 @@
 """Rerank cost per query, excluding the query's own encoding (target: under 1 ms).
 
-What is timed is ``Pipeline.rerank``: for each query, the caption-score lookup over its top 20
+What is timed is the rerank step of the ranking core: for each query, the caption-score lookup over its top 20
+(``Pipeline.semantic_scores``) and the fusion + re-sort (``cgrs.pipeline.ranking.rank_candidates``)
 candidates (cached caption embeddings, cosine with the query's sentence embedding; max over lines
 with ``caption_pooling = max``), the fusion ``a * s_coarse + (1 - a) * s_sem`` and the re-sort. The
 stage-1 candidates come from a real exact search over a random 51,355 x 256 gallery; caption
@@ -24,6 +25,7 @@ from cgrs.data.dataset import GalleryImage  # noqa: E402
 from cgrs.index import ExactIndex  # noqa: E402
 from cgrs.pipeline import Pipeline, PipelineConfig  # noqa: E402
 from cgrs.pipeline.core import GalleryIndex  # noqa: E402
+from cgrs.pipeline.ranking import rank_candidates  # noqa: E402
 from common import write_section  # noqa: E402
 
 N, D, D_TEXT, TOP_K, N_QUERIES = 51_355, 256, 384, 20, 1000
@@ -50,20 +52,20 @@ def setup(pooling: str, lines: int, normalization: str):
     return pipe, gallery, candidates, query_text
 
 
-def slice_candidates(candidates, q: int):
-    from cgrs.pipeline.core import Candidates
-
-    return Candidates(candidates.rows[q:q + 1], candidates.coarse[q:q + 1], candidates.itc[q:q + 1])
+def rerank(pipe, query_text, gallery, candidates, normalization: str):
+    """What the ranking core does after stage 1 and captioning: caption scores, fusion, re-sort."""
+    candidates.caption = pipe.semantic_scores(query_text, gallery, candidates.rows)
+    return rank_candidates(candidates, 0.3, normalization)
 
 
 def measure(pooling: str, lines: int, normalization: str) -> dict:
     pipe, gallery, candidates, query_text = setup(pooling, lines, normalization)
-    batched = timeit(lambda: pipe.rerank(query_text, gallery, candidates), repeat=5)
-    singles = [slice_candidates(candidates, q) for q in range(200)]
+    batched = timeit(lambda: rerank(pipe, query_text, gallery, candidates, normalization), repeat=5)
+    singles = [candidates.select(slice(q, q + 1)) for q in range(200)]
 
     def one_at_a_time():
         for q, c in enumerate(singles):
-            pipe.rerank(query_text[q:q + 1], gallery, c)
+            rerank(pipe, query_text[q:q + 1], gallery, c, normalization)
 
     one = timeit(one_at_a_time, repeat=5)
     t0 = time.perf_counter()
@@ -87,7 +89,7 @@ def main() -> None:
         f"Software: {software()}. Load average {load_start} at start, {load_average()} at the end "
         "(the CPUs were shared with other jobs).",
         "",
-        f"`Pipeline.rerank` over the top {TOP_K} stage-1 candidates of each of {N_QUERIES:,} queries on a "
+        f"Caption scores + fusion + re-sort (`rank_candidates`) over the top {TOP_K} stage-1 candidates of each of {N_QUERIES:,} queries on a "
         f"{N:,}-image gallery; cached {D_TEXT}-d caption embeddings; alpha 0.3. Batched: all queries in one "
         "call; one at a time: 200 single-query calls. The query's own encoding (sentence encoder) is not "
         "included; the caption-score lookup is also shown alone.",

@@ -1,161 +1,194 @@
-"""Stage-1 search throughput: cgrs exact search vs numpy brute force vs FAISS flat, in one run.
+"""Stage-1 search speed: FAISS IndexFlatIP vs cgrs ``exact`` in fp32 and in certified bf16, in one run.
 
-Random unit galleries of 51,355 x 256 (GeoText-1652's drone test gallery) and 1,000,000 x 256;
-1,000 random unit queries, k = 10. Batched: all 1,000 queries in one call. One at a time: a loop
-of single-query calls. The cgrs exact time is also split into its two parts, the similarity
-product and the top-k selection (the same blocks, timed separately), which must not cost more than
-the product. Writes bench/results/search.md.
+Galleries: random unit vectors of 51,355 x 256 (GeoText-1652's drone test gallery) and 1,000,000 x 256
+with 1,000 random unit queries; real ``lite`` embeddings of the demo gallery with 1,000 of its captions
+as text queries; the shipped UCM-Captions reference set (lite image embeddings, 1,000 caption
+embeddings). k = 10. "batched": all queries in one call; "one query": a loop of single-query calls.
+The methods are interleaved over rounds (bench/harness.py) and the speed-ups are medians of per-round
+ratios. Every method's top-10 is compared with fp32 brute force (numpy float64 products rounded to
+float32, equal scores the higher row first): "identical" is the share of queries whose ordered top-10
+is the same. The run is marked "not idle" when the load average exceeds half the cores; only idle
+runs are quoted in the README.
 
-    python bench/bench_search.py              # both galleries (about 3-4 minutes on 2 cores)
-    python bench/bench_search.py --quick      # 51,355 only
+    python bench/bench_search.py            # all galleries (about 5-10 minutes on 2 idle cores)
+    python bench/bench_search.py --quick    # a smoke run: small galleries, 2 rounds (under a minute)
+
+Writes bench/results/search.md and bench/results/search.json.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
-import time
+import tempfile
 from pathlib import Path
 
 import numpy as np
-import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _search_common import load_average, random_gallery, software, table, timeit  # noqa: E402
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+from _search_common import random_gallery, table  # noqa: E402
 from cgrs.index import ExactIndex  # noqa: E402
-from cgrs.index.exact import DEFAULT_GALLERY_BLOCK, DEFAULT_QUERY_BATCH  # noqa: E402
-from common import write_section  # noqa: E402
+from cgrs.index.exact import DEFAULT_GALLERY_BLOCK, DEFAULT_QUERY_BATCH, GROUP  # noqa: E402
+from common import RESULTS, stamp  # noqa: E402
+from harness import header_markdown, interleaved, load_average, machine_info, ratio  # noqa: E402
 
 K = 10
+ROOT = HERE.parent
+REFERENCE = ROOT / "src" / "cgrs" / "assets" / "reference"
+DEMO = ROOT / "src" / "cgrs" / "assets" / "demo"
 
 
-def numpy_brute_force(queries: np.ndarray, gallery: np.ndarray, k: int, chunk: int = 1000) -> np.ndarray:
-    """The textbook reference: full score matrix (``chunk`` queries at a time), argpartition, sort."""
+def fp32_brute_force(queries: np.ndarray, gallery: np.ndarray, k: int, block: int = 65_536,
+                     chunk: int = 200) -> np.ndarray:
+    """The reference top-k: float64 products rounded to float32, score descending, equal scores the higher
+    gallery row first (the order exact search promises). The gallery is read in blocks of ``block`` rows
+    (each converted to float64 once); each block keeps its best ``4k + 64`` per query, so the answer is
+    exact unless more rows than that tie at the k-th place inside one block."""
+    width = 4 * k + 64
+    kept_s = np.empty((len(queries), 0), dtype=np.float32)
+    kept_i = np.empty((len(queries), 0), dtype=np.int64)
+    q64 = queries.astype(np.float64)
+    for start in range(0, len(gallery), block):
+        g64 = gallery[start:start + block].astype(np.float64)
+        take = min(width, len(g64))
+        part_s = np.empty((len(queries), take), dtype=np.float32)
+        part_i = np.empty((len(queries), take), dtype=np.int64)
+        for s in range(0, len(queries), chunk):
+            scores = (q64[s:s + chunk] @ g64.T).astype(np.float32)
+            idx = np.argpartition(-scores, take - 1, axis=1)[:, :take]
+            part_s[s:s + chunk] = np.take_along_axis(scores, idx, axis=1)
+            part_i[s:s + chunk] = idx + start
+        kept_s, kept_i = np.concatenate([kept_s, part_s], 1), np.concatenate([kept_i, part_i], 1)
     out = np.empty((len(queries), k), dtype=np.int64)
-    for start in range(0, len(queries), chunk):
-        scores = queries[start:start + chunk] @ gallery.T
-        part = np.argpartition(-scores, k - 1, axis=1)[:, :k]
-        order = np.argsort(-np.take_along_axis(scores, part, axis=1), axis=1)
-        out[start:start + chunk] = np.take_along_axis(part, order, axis=1)
+    for q in range(len(queries)):
+        order = np.lexsort((-kept_i[q], -kept_s[q]))[:k]
+        out[q] = kept_i[q][order]
     return out
 
 
-def split_product_topk(queries: np.ndarray, gallery: np.ndarray, k: int) -> tuple[float, float]:
-    """Seconds spent in the similarity products and in the top-k selections of cgrs exact search
-    (the same blocks and preallocated buffers as ``exact_search``, each part timed on its own)."""
-    q = torch.from_numpy(queries)
-    g = torch.from_numpy(gallery)
-    product = select = 0.0
-    rows = min(len(q), DEFAULT_QUERY_BATCH)
-    buffer = torch.empty(rows * DEFAULT_GALLERY_BLOCK)
-    with torch.inference_mode():
-        for qs in range(0, len(q), DEFAULT_QUERY_BATCH):
-            qb = q[qs:qs + DEFAULT_QUERY_BATCH]
-            parts = []
-            for start in range(0, len(g), DEFAULT_GALLERY_BLOCK):
-                block = g[start:start + DEFAULT_GALLERY_BLOCK]
-                scores = buffer[:len(qb) * len(block)].view(len(qb), len(block))
-                t0 = time.perf_counter()
-                torch.matmul(qb, block.T, out=scores)
-                t1 = time.perf_counter()
-                parts.append(torch.topk(scores, k, dim=1, sorted=False))
-                t2 = time.perf_counter()
-                product += t1 - t0
-                select += t2 - t1
-            t0 = time.perf_counter()
-            torch.topk(torch.cat([p.values for p in parts], 1), k, dim=1)
-            select += time.perf_counter() - t0
-    return product, select
+def identical(rows: np.ndarray, truth: np.ndarray) -> float:
+    return float(np.mean(np.all(rows == truth, axis=1)))
 
 
-def bench_gallery(n: int, d: int, n_queries: int, single: int, repeat: int, warmup: int = 1) -> dict:
+def methods_for(gallery: np.ndarray):
     import faiss
 
-    gallery = random_gallery(n, d, seed=1)
-    queries = random_gallery(n_queries, d, seed=2)
-    exact = ExactIndex()
-    exact.build(gallery)
-    flat = faiss.IndexFlatIP(d)
+    flat = faiss.IndexFlatIP(gallery.shape[1])
     flat.add(gallery)
-    methods = {
-        "cgrs exact": lambda qs: exact.search(qs, K)[1],
-        "FAISS IndexFlatIP": lambda qs: flat.search(qs, K)[1],
-        "numpy brute force": lambda qs: numpy_brute_force(qs, gallery, K, chunk=1000 if n < 200_000 else 100),
-    }
-    truth = methods["numpy brute force"](queries)
-    result = {"n": n, "d": d, "rows": []}
-    for name, fn in methods.items():
-        agree = float(np.mean([len(set(a) & set(b)) / K for a, b in zip(fn(queries), truth)]))
-        batched = timeit(lambda: fn(queries), repeat=repeat, warmup=warmup)
-        singles = queries[:single]
-        one = timeit(lambda: [fn(singles[i:i + 1]) for i in range(len(singles))], repeat=repeat, warmup=warmup)
-        result["rows"].append({"method": name, "batched_s": batched["median"], "batched_best_s": batched["best"],
-                               "batched_qps": n_queries / batched["median"],
-                               "single_ms": one["median"] * 1e3 / len(singles),
-                               "single_qps": len(singles) / one["median"], "agree": agree})
-        print(f"  {n:>9,} {name:<20} batched {n_queries / batched['median']:9.0f} q/s "
-              f"(median {batched['median'] * 1e3:.0f} ms, best {batched['best'] * 1e3:.0f} ms); "
-              f"one at a time {one['median'] * 1e3 / len(singles):.2f} ms/query; agreement {agree:.4f}", flush=True)
-    splits = [split_product_topk(queries, gallery, K) for _ in range(repeat)]
-    result["product_s"] = float(np.median([p for p, _ in splits]))
-    result["topk_s"] = float(np.median([s for _, s in splits]))
-    by = {r["method"]: r for r in result["rows"]}
-    result["ratio_faiss_over_cgrs"] = by["FAISS IndexFlatIP"]["batched_s"] / by["cgrs exact"]["batched_s"]
-    result["ratio_best"] = by["FAISS IndexFlatIP"]["batched_best_s"] / by["cgrs exact"]["batched_best_s"]
-    print(f"  product {result['product_s'] * 1e3:.0f} ms, top-k {result['topk_s'] * 1e3:.0f} ms; "
-          f"FAISS flat time / cgrs exact time = {result['ratio_faiss_over_cgrs']:.2f}", flush=True)
-    return result
+    exact32 = ExactIndex(precision="fp32")
+    exact32.build(gallery)
+    exact16 = ExactIndex(precision="bf16")
+    exact16.build(gallery)
+    return {"FAISS IndexFlatIP": lambda q: flat.search(q, K)[1],
+            "cgrs exact fp32": lambda q: exact32.search(q, K)[1],
+            "cgrs exact bf16 (certified)": lambda q: exact16.search(q, K)[1]}, exact16
 
 
-def render(results: list[dict], n_queries: int, single: dict[int, int], load_start: str, load_end: str) -> str:
+def bench_gallery(label: str, gallery: np.ndarray, queries: np.ndarray, single: int, rounds: int) -> dict:
+    print(f"{label}: {len(gallery):,} x {gallery.shape[1]}, {len(queries):,} queries", flush=True)
+    truth = fp32_brute_force(queries, gallery, K)
+    methods, exact16 = methods_for(gallery)
+    agree = {name: identical(fn(queries), truth) for name, fn in methods.items()}
+    fallback = dict(exact16.last_stats)
+    ones = queries[:single]
+    batched = interleaved({name: (lambda fn=fn: fn(queries)) for name, fn in methods.items()}, rounds=rounds)
+    one = interleaved({name: (lambda fn=fn: [fn(ones[i:i + 1]) for i in range(len(ones))])
+                       for name, fn in methods.items()}, rounds=rounds)
     rows = []
-    for r in results:
-        for m in r["rows"]:
-            rows.append([f"{r['n']:,} x {r['d']}", m["method"], m["batched_qps"], m["batched_s"] * 1e3,
-                         m["single_qps"], m["single_ms"], m["agree"]])
-    parts = [
-        f"Software: {software()}. Load average (1/5/15 min) {load_start} at start, {load_end} at the end: "
-        "**the 2 CPUs were shared with other jobs during the run**, so absolute numbers are noisy; the methods "
-        "were measured alternately in the same run, so their ratios are the comparable figure.",
+    for name in methods:
+        rows.append({"method": name, "batched_ms": batched["medians"][name] * 1e3,
+                     "batched_qps": len(queries) / batched["medians"][name],
+                     "single_ms": one["medians"][name] * 1e3 / len(ones),
+                     "speedup_batched": ratio(batched, name, "FAISS IndexFlatIP"),
+                     "speedup_single": ratio(one, name, "FAISS IndexFlatIP"),
+                     "identical_top10": agree[name]})
+        r = rows[-1]
+        print(f"  {name:<28} batched {r['batched_ms']:9.1f} ms ({r['speedup_batched']:.2f}x FAISS), one query "
+              f"{r['single_ms']:.3f} ms ({r['speedup_single']:.2f}x), identical top-10 {r['identical_top10']:.4f}",
+              flush=True)
+    return {"label": label, "n": len(gallery), "d": int(gallery.shape[1]), "queries": len(queries),
+            "single_queries": len(ones), "rounds": rounds, "rows": rows, "bf16_fallback": fallback,
+            "times_batched": batched["times"], "times_single": one["times"]}
+
+
+def demo_embeddings(cache: Path, n_queries: int) -> tuple[np.ndarray, np.ndarray]:
+    """lite embeddings of the demo gallery (cached in ``cache``) and of its first ``n_queries`` captions."""
+    from cgrs.data import open_dataset
+    from cgrs.pipeline import Pipeline, PipelineConfig
+
+    dataset = open_dataset(DEMO, "val")
+    pipe = Pipeline(PipelineConfig(encoder="lite", cache_dir=cache))
+    vectors = np.ascontiguousarray(pipe.embed_gallery(dataset.images), dtype=np.float32)
+    texts = [q.text for q in dataset.queries][:n_queries]
+    return vectors, np.ascontiguousarray(pipe.encoder.encode_texts(texts), dtype=np.float32)
+
+
+def unit(x: np.ndarray) -> np.ndarray:
+    x = x.astype(np.float32)
+    return x / np.linalg.norm(x, axis=1, keepdims=True)
+
+
+def render(info: dict, before, after, results: list[dict]) -> str:
+    lines = header_markdown(info, before, after) + [
         "",
-        f"Random unit galleries, {n_queries:,} random unit queries, k = {K}; median of 3 runs after a warm-up "
-        "(51,355), one run (1,000,000). "
-        "\"batched\": all queries in one call; \"one at a time\": a loop of single-query calls "
-        f"({', '.join(f'{v} queries at {k:,}' for k, v in single.items())}). \"agreement\" is the overlap of the "
-        "top-10 with numpy's (1.0 = same sets). cgrs exact: torch matmul over gallery blocks of "
-        f"{DEFAULT_GALLERY_BLOCK:,} rows and query batches of {DEFAULT_QUERY_BATCH}, top-k per block, one merge.",
+        f"k = {K}. Methods interleaved over rounds (median of per-round ratios; x FAISS > 1 = faster than FAISS "
+        "IndexFlatIP). cgrs exact: query batches of "
+        f"{DEFAULT_QUERY_BATCH}, gallery blocks of {DEFAULT_GALLERY_BLOCK:,} rows, groups of {GROUP} columns; bf16: "
+        "oneDNN scan, candidates certified by the error bound, re-scored exactly (cgrs/index/exact.py). "
+        "\"identical\": share of queries whose ordered top-10 equals fp32 brute force (float64 products rounded "
+        "to float32, ties: higher row first); FAISS may order near-equal scores differently.",
         "",
-        table(["gallery", "method", "batched q/s", "batched ms (1,000 q)", "one-at-a-time q/s", "ms / query",
-               "agreement"], rows),
+        table(["gallery", "method", "batched ms", "batched q/s", "x FAISS (batched)", "one query ms",
+               "x FAISS (one query)", "identical top-10"],
+              [[f"{r['label']}: {r['n']:,} x {r['d']}, {r['queries']:,} q", m["method"], m["batched_ms"],
+                m["batched_qps"], m["speedup_batched"], m["single_ms"], m["speedup_single"], m["identical_top10"]]
+               for r in results for m in r["rows"]]),
         "",
-        "Where the cgrs exact time goes (batched, the same blocks timed separately):",
-        "",
-        table(["gallery", "similarity product ms", "top-k selection ms", "top-k / product",
-               "FAISS flat time / cgrs exact time (median)", "same, best runs"],
-              [[f"{r['n']:,} x {r['d']}", r["product_s"] * 1e3, r["topk_s"] * 1e3, r["topk_s"] / r["product_s"],
-                r["ratio_faiss_over_cgrs"], r["ratio_best"]] for r in results]),
-        "",
-        "A ratio above 1 means cgrs exact search is faster than FAISS flat.",
+        "bf16 queries that fell back to the fp32 scan (the bound could not certify their k-th place): "
+        + "; ".join(f"{r['label']} {r['bf16_fallback'].get('fallback_fp32', 0)} of {r['queries']:,}" for r in results)
+        + ".",
     ]
-    return "\n".join(parts)
+    return "\n".join(lines)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--quick", action="store_true", help="only the 51,355-image gallery")
-    parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument("--quick", action="store_true", help="smoke run: small galleries, 2 rounds, no encoding")
+    parser.add_argument("--rounds", type=int, default=5)
+    parser.add_argument("--cache", type=Path, default=Path(tempfile.gettempdir()) / "cgrs-bench-search",
+                        help="where the demo gallery's lite embeddings are kept between runs")
+    parser.add_argument("--out", type=Path, default=RESULTS / "search", help="results path without suffix")
     args = parser.parse_args()
-    load_start = load_average()
-    # The 1M gallery: one timed run per method (each takes tens of seconds), to keep the run near 5 minutes.
-    sizes = [(51_355, 200, args.repeat, 1)] + ([] if args.quick else [(1_000_000, 10, 1, 0)])
+    info, before = machine_info(), load_average()
+    rounds = 2 if args.quick else args.rounds
+    n_queries = 200 if args.quick else 1000
+    queries = random_gallery(n_queries, 256, seed=2)
+    plan = [("random", 20_000 if args.quick else 51_355, 20 if args.quick else 200)]
+    if not args.quick:
+        plan.append(("random", 1_000_000, 20))
     results = []
-    for n, single, repeat, warmup in sizes:
-        print(f"gallery {n:,} x 256", flush=True)
-        results.append(bench_gallery(n, 256, 1000, single, repeat, warmup))
-    body = render(results, 1000, {n: single for n, single, *_ in sizes}, load_start, load_average())
-    path = write_section("search", "Stage-1 search throughput (issue 2)", body)
+    for _, n, single in plan:
+        results.append(bench_gallery("random", random_gallery(n, 256, seed=1), queries, single,
+                                     rounds if n < 500_000 else min(rounds, 3)))
+    if not args.quick:
+        vectors, texts = demo_embeddings(args.cache, 1000)
+        results.append(bench_gallery("demo gallery, lite, caption queries", vectors, texts, 200, rounds))
+    images = unit(np.load(REFERENCE / "image_emb.npy"))
+    captions = unit(np.load(REFERENCE / "caption_lite.npy"))[:n_queries]
+    results.append(bench_gallery("UCM train reference set, lite, caption queries", images, captions,
+                                 20 if args.quick else 200, rounds))
+    after = load_average()
+    body = render(info, before, after, results)
+    title = "## Stage-1 search speed (issue 12)" + (" -- quick smoke run" if args.quick else "")
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.with_suffix(".md").write_text(f"{title}\n\nDate: {stamp()}.\n\n{body}\n")
+    args.out.with_suffix(".json").write_text(json.dumps(
+        {"date": stamp(), "quick": args.quick, "machine": info, "load_before": before, "load_after": after,
+         "results": results}, indent=1))
     print(body)
-    print(f"wrote {path}")
+    print(f"wrote {args.out.with_suffix('.md')}")
 
 
 if __name__ == "__main__":

@@ -2,9 +2,15 @@
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import os
+import sys
+import traceback
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Sequence
 
 import pytest
 
@@ -15,10 +21,75 @@ os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
 # imported or started, and the cluster's processes read it from the environment: set it once, here,
 # before anything imports ray, so the driver and the cluster it starts always agree.
 os.environ["RAY_AUTH_MODE"] = "disabled"
+# Nothing a test runs writes into the user's cache folder: the default cache dir (CGRS_CACHE_DIR, else
+# platformdirs' user cache) points into the session's temp folder (the fixture below).
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED_UCM = REPO.parent / "shared" / "data" / "ucm_captions"
 DEMO = REPO / "src" / "cgrs" / "assets" / "demo"
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _default_cache_in_tmp(tmp_path_factory) -> None:
+    """CGRS_CACHE_DIR for the whole session: a temp folder, never the user's cache directory."""
+    os.environ["CGRS_CACHE_DIR"] = str(tmp_path_factory.mktemp("default_cache"))
+
+
+@dataclass
+class CliResult:
+    """What one run of the ``cgrs`` entry point did: exit code and the two streams."""
+
+    code: int
+    stdout: str
+    stderr: str
+
+    @property
+    def output(self) -> str:
+        return self.stdout + self.stderr
+
+    @property
+    def error_lines(self) -> list[str]:
+        """The non-blank lines of stderr (the progress bars of a run that got that far included)."""
+        return [line for line in self.stderr.splitlines() if line.strip()]
+
+
+def run_cli(args: Sequence[str], env: dict[str, str] | None = None) -> CliResult:
+    """Run ``cgrs ARGS`` in this process through the real entry point (``cgrs.cli.main``), as a shell
+    would: exit code, stdout and stderr; an exception that escapes ``main`` is a traceback on stderr
+    and exit code 1, as Python prints it."""
+    import cgrs.cli
+
+    stdout, stderr = io.StringIO(), io.StringIO()
+    saved_argv, saved_env = sys.argv, dict(os.environ)
+    sys.argv = ["cgrs", *map(str, args)]
+    os.environ.update(env or {})
+    code = 0
+    try:
+        with contextlib.redirect_stdout(stdout), contextlib.redirect_stderr(stderr):
+            try:
+                cgrs.cli.main()
+            except SystemExit as exc:
+                code = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
+            except BaseException:  # noqa: BLE001  (what the user would see: a traceback)
+                stderr.write(traceback.format_exc())
+                code = 1
+    finally:
+        sys.argv = saved_argv
+        os.environ.clear()
+        os.environ.update(saved_env)
+    return CliResult(code, stdout.getvalue(), stderr.getvalue())
+
+
+def assert_one_line_error(result: CliResult, *fragments: str) -> str:
+    """Exit code 2, no traceback, and one ``error: ...`` line on stderr holding every fragment."""
+    assert "Traceback" not in result.output, result.output
+    assert result.code == 2, (result.code, result.output)
+    errors = [line for line in result.stderr.splitlines() if line.startswith("error: ")]
+    assert len(errors) == 1, result.stderr
+    assert result.stderr.rstrip("\n").endswith(errors[0]), result.stderr  # nothing after the error line
+    for fragment in fragments:
+        assert fragment in errors[0], (fragment, errors[0])
+    return errors[0]
 
 
 @pytest.fixture(scope="session")

@@ -11,16 +11,32 @@ Actions: ``ok``, ``429`` (with ``Retry-After: retry_after``), ``429ms`` (``retry
 timeout), ``malformed`` (200 with a broken JSON body), ``nochoices`` (200, JSON without choices),
 ``empty`` (200, empty caption), ``drop`` (closes the connection without answering).
 
+The Batch API too: ``/v1/files`` (multipart upload, list, retrieve, content) and ``/v1/batches``
+(create, list, retrieve, cancel). A batch is validated when created (every line needs a unique
+``custom_id``, ``method`` POST, the batch's ``url`` and a chat body with an image) and moves one
+state per retrieve: validating -> in_progress (``batch_polls`` retrieves) -> completed, or failed
+(validation), expired (half the lines done, the rest ``batch_expired`` in the error file) or, after
+a cancel, cancelled (likewise half). ``batch_script`` gives each new batch its fate in turn
+("complete", "expire", "fail"). Each line takes the next action of its image's script: "ok" lines go
+to the output file, "400", "500", ... to the error file with their status and error body, and
+"line_error" to the error file with an ``error`` object and no response. ``hold`` ("upload" or
+"create") stores the file or creates the batch, sets ``held`` and then answers only after
+``hold_s`` seconds, once: the window in which a test kills the client.
+
 Run standalone: ``python tests/fake_openai_server.py --port 8011 --latency 0.5``.
 """
 
 from __future__ import annotations
 
 import asyncio
+import email.parser
+import email.policy
 import hashlib
+import itertools
 import json
 import threading
 import time
+import urllib.parse
 from collections import defaultdict
 from dataclasses import dataclass, field
 
@@ -47,6 +63,10 @@ class ServerStats:
     records: list[RequestRecord] = field(default_factory=list)
     in_flight: int = 0
     max_in_flight: int = 0
+    uploads: list[dict] = field(default_factory=list)        # files.create calls that stored a file
+    batches_created: list[dict] = field(default_factory=list)
+    batch_lines: list[str] = field(default_factory=list)     # image digest of every line of every created batch
+    calls: list[tuple[str, str]] = field(default_factory=list)  # (method, path) of every Files/Batches call
 
     def by_digest(self) -> dict[str, list[RequestRecord]]:
         out: dict[str, list[RequestRecord]] = defaultdict(list)
@@ -80,15 +100,25 @@ class FakeOpenAIServer:
 
     def __init__(self, latency: float = 0.0, script: dict[str, list[str]] | None = None,
                  retry_after: float = 1.0, slow_s: float = 3.0, host: str = "127.0.0.1", port: int = 0,
-                 require_key: str | None = None) -> None:
+                 require_key: str | None = None, default_action: str = "ok", batch_script: list[str] | None = None,
+                 batch_polls: int = 1, hold: str | None = None, hold_s: float = 60.0) -> None:
         self.latency = latency
         self.script = {k: list(v) for k, v in (script or {}).items()}
+        self.default_action = default_action
+        self.batch_script = list(batch_script or [])
+        self.batch_polls = batch_polls
+        self.hold, self.hold_s = hold, hold_s
+        self.held = threading.Event()
+        self.files: dict[str, dict] = {}
+        self.batches: dict[str, dict] = {}
+        self._batch_state: dict[str, dict] = {}
+        self._ids = itertools.count(1)
         self.retry_after = retry_after
         self.slow_s = slow_s
         self.host, self.port = host, port
         self.require_key = require_key
         self.stats = ServerStats()
-        self._lock = threading.Lock()
+        self._lock = threading.RLock()
         self._loop: asyncio.AbstractEventLoop | None = None
         self._server: asyncio.base_events.Server | None = None
         self._thread: threading.Thread | None = None
@@ -150,7 +180,16 @@ class FakeOpenAIServer:
                     if ":" in line:
                         name, value = line.split(":", 1)
                         headers[name.strip().lower()] = value.strip()
-                body = await reader.readexactly(int(headers.get("content-length", "0") or 0))
+                if headers.get("transfer-encoding", "").lower() == "chunked":
+                    body = b""
+                    while True:
+                        size = int((await reader.readuntil(b"\r\n")).split(b";")[0].strip(), 16)
+                        chunk = await reader.readexactly(size + 2)
+                        if size == 0:
+                            break
+                        body += chunk[:-2]
+                else:
+                    body = await reader.readexactly(int(headers.get("content-length", "0") or 0))
                 keep = await self._respond(method, path, headers, body, reader, writer)
                 if not keep:
                     return
@@ -165,10 +204,22 @@ class FakeOpenAIServer:
     def _next_action(self, digest: str | None) -> str:
         with self._lock:
             steps = self.script.get(digest or "")
-            return steps.pop(0) if steps else "ok"
+            return steps.pop(0) if steps else self.default_action
 
     async def _respond(self, method, path, headers, body, reader, writer) -> bool:
-        if method != "POST" or path.split("?")[0].rstrip("/") != "/v1/chat/completions":
+        route = path.split("?")[0].rstrip("/")
+        if route.startswith(("/v1/files", "/v1/batches")):
+            with self._lock:
+                self.stats.calls.append((method, route))
+            query = dict(urllib.parse.parse_qsl(urllib.parse.urlsplit(path).query))
+            status, content, hold = self._batch_api(method, route, query, headers, body)
+            if hold:
+                self.held.set()
+                if not await _sleep_unless_closed(reader, self.hold_s):
+                    return False
+            await self._write(writer, status, content)
+            return True
+        if method != "POST" or route != "/v1/chat/completions":
             await self._write(writer, 404, {"error": {"message": f"no route {method} {path}", "type": "not_found"}})
             return True
         if self.require_key and headers.get("authorization") != f"Bearer {self.require_key}":
@@ -234,6 +285,153 @@ class FakeOpenAIServer:
             return 200, {}, {"id": "chatcmpl-y", "object": "chat.completion", "model": payload.get("model"), "created": 0}
         raise ValueError(f"unknown fake-server action {action!r}")
 
+    # -- the Batch API -----------------------------------------------------------------------
+    def _new_id(self, prefix: str) -> str:
+        return f"{prefix}-{next(self._ids):04d}"
+
+    def _store_file(self, filename: str, purpose: str, data: bytes) -> dict:
+        file = {"id": self._new_id("file"), "object": "file", "bytes": len(data), "created_at": int(time.time()),
+                "filename": filename, "purpose": purpose, "status": "processed"}
+        self.files[file["id"]] = file | {"_data": data}
+        return file
+
+    @staticmethod
+    def _public(obj: dict) -> dict:
+        return {k: v for k, v in obj.items() if not k.startswith("_")}
+
+    def _batch_api(self, method: str, route: str, query: dict, headers: dict, body: bytes) -> tuple[int, object, bool]:
+        """(status, JSON or bytes, hold the answer) for one Files / Batches call."""
+        parts = route.split("/")[2:]  # ["files", id?, "content"?] or ["batches", id?, "cancel"?]
+        not_found = (404, {"error": {"message": f"no such object: {route}", "type": "invalid_request_error"}}, False)
+        with self._lock:
+            if parts == ["files"] and method == "POST":
+                fields = _multipart(headers.get("content-type", ""), body)
+                filename, data = fields.get("file", ("upload.jsonl", b""))
+                file = self._store_file(filename, fields.get("purpose", ("", b""))[1].decode(), data)
+                self.stats.uploads.append(self._public(file))
+                hold = self.hold == "upload"
+                self.hold = None if hold else self.hold
+                return 200, file, hold
+            if parts == ["files"] and method == "GET":
+                data = [self._public(f) for f in self.files.values()
+                        if not query.get("purpose") or f["purpose"] == query["purpose"]]
+                return 200, {"object": "list", "data": data[::-1], "has_more": False}, False
+            if len(parts) >= 2 and parts[0] == "files" and method == "GET":
+                file = self.files.get(parts[1])
+                if file is None:
+                    return not_found
+                return (200, file["_data"], False) if parts[2:] == ["content"] else (200, self._public(file), False)
+            if parts == ["batches"] and method == "POST":
+                return self._create_batch(json.loads(body))
+            if parts == ["batches"] and method == "GET":
+                data = [self._public(b) for b in self.batches.values()][::-1]
+                return 200, {"object": "list", "data": data, "has_more": False}, False
+            if len(parts) >= 2 and parts[0] == "batches":
+                batch = self.batches.get(parts[1])
+                if batch is None:
+                    return not_found
+                if parts[2:] == ["cancel"] and method == "POST":
+                    if batch["status"] in ("validating", "in_progress", "finalizing"):
+                        batch["status"], batch["cancelling_at"] = "cancelling", int(time.time())
+                    return 200, self._public(batch), False
+                if method == "GET":
+                    self._advance(batch)
+                    return 200, self._public(batch), False
+        return 404, {"error": {"message": f"no route {method} {route}", "type": "not_found"}}, False
+
+    def _create_batch(self, payload: dict) -> tuple[int, object, bool]:
+        file = self.files.get(payload.get("input_file_id", ""))
+        if file is None or file["purpose"] != "batch":
+            return 400, {"error": {"message": "input_file_id is not a batch file", "type": "invalid_request_error"}}, False
+        endpoint = payload.get("endpoint")
+        lines, errors, seen = [], [], set()
+        for number, raw in enumerate(file["_data"].decode("utf-8").splitlines(), 1):
+            try:
+                line = json.loads(raw)
+                if line["custom_id"] in seen:
+                    raise ValueError(f"duplicate custom_id {line['custom_id']!r}")
+                if line["method"] != "POST" or line["url"] != endpoint:
+                    raise ValueError(f"method/url must be POST {endpoint}")
+                digest, prompt = _image_digest(line["body"])
+                if not digest or not line["body"].get("model"):
+                    raise ValueError("body needs a model and an image")
+                seen.add(line["custom_id"])
+                lines.append((line, digest, prompt))
+            except (ValueError, KeyError, TypeError) as exc:
+                errors.append({"code": "invalid_request", "message": str(exc), "param": None, "line": number})
+        now = int(time.time())
+        batch = {"id": self._new_id("batch"), "object": "batch", "endpoint": endpoint, "errors": None,
+                 "input_file_id": file["id"], "completion_window": payload.get("completion_window"),
+                 "status": "validating", "output_file_id": None, "error_file_id": None, "created_at": now,
+                 "in_progress_at": None, "expires_at": now + 86400, "finalizing_at": None, "completed_at": None,
+                 "failed_at": None, "expired_at": None, "cancelling_at": None, "cancelled_at": None,
+                 "request_counts": {"total": len(lines) + len(errors), "completed": 0, "failed": 0},
+                 "metadata": payload.get("metadata")}
+        fate = self.batch_script.pop(0) if self.batch_script else "complete"
+        self._batch_state[batch["id"]] = {"fate": "fail" if errors else fate, "errors": errors, "lines": lines, "polls": 0}
+        self.batches[batch["id"]] = batch
+        self.stats.batches_created.append(dict(batch))
+        self.stats.batch_lines.extend(digest for _, digest, _ in lines)
+        hold = self.hold == "create"
+        self.hold = None if hold else self.hold
+        return 200, batch, hold
+
+    def _advance(self, batch: dict) -> None:
+        """One step of the batch's life, taken on each retrieve."""
+        state, now = self._batch_state[batch["id"]], int(time.time())
+        if batch["status"] == "validating":
+            if state["fate"] == "fail":
+                batch.update(status="failed", failed_at=now,
+                             errors={"object": "list", "data": state["errors"] or [
+                                 {"code": "token_limit_exceeded", "message": "Enqueued token limit reached.",
+                                  "param": None, "line": None}]})
+            else:
+                batch.update(status="in_progress", in_progress_at=now)
+        elif batch["status"] == "in_progress":
+            state["polls"] += 1
+            if state["polls"] >= self.batch_polls:
+                if state["fate"] == "expire":
+                    self._finish(batch, state, len(state["lines"]) // 2 + len(state["lines"]) % 2, "expired", "batch_expired")
+                else:
+                    self._finish(batch, state, len(state["lines"]), "completed", None)
+        elif batch["status"] == "cancelling":
+            done = (len(state["lines"]) + 1) // 2 if batch["in_progress_at"] else 0
+            self._finish(batch, state, done, "cancelled", "batch_cancelled")
+
+    def _finish(self, batch: dict, state: dict, n_done: int, status: str, rest_code: str | None) -> None:
+        out, err, now = [], [], int(time.time())
+        for number, (line, digest, prompt) in enumerate(state["lines"]):
+            request_id = f"batch_req_{batch['id']}_{number}"
+            if number >= n_done:
+                message = {"batch_expired": "This request could not be executed before the completion window expired.",
+                           "batch_cancelled": "This request was not executed because the batch was cancelled."}[rest_code]
+                err.append({"id": request_id, "custom_id": line["custom_id"], "response": None,
+                            "error": {"code": rest_code, "message": message}})
+                continue
+            action = self._next_action(digest)
+            record = RequestRecord(digest=digest, action=action, arrived=time.monotonic(), body=line["body"])
+            self.stats.records.append(record)
+            if action in ("line_error", "drop", "malformed", "nochoices"):
+                record.status = 500
+                err.append({"id": request_id, "custom_id": line["custom_id"], "response": None,
+                            "error": {"code": "server_error", "message": "The model failed to process this request."}})
+            else:
+                status_code, _, content = self._reply(action if action != "slow" else "ok", line["body"], prompt, digest, record)
+                record.status = status_code
+                entry = {"id": request_id, "custom_id": line["custom_id"],
+                         "response": {"status_code": status_code, "request_id": f"req_{number}", "body": content},
+                         "error": None}
+                (out if status_code == 200 else err).append(entry)
+            record.finished = time.monotonic()
+        counts = {"total": len(state["lines"]), "completed": sum(1 for e in out), "failed": len(err)}
+        batch.update(status=status, request_counts=counts, **{f"{status}_at": now})
+        if out:
+            batch["output_file_id"] = self._store_file(f"{batch['id']}_output.jsonl", "batch_output",
+                                                       "".join(json.dumps(e) + "\n" for e in out).encode())["id"]
+        if err:
+            batch["error_file_id"] = self._store_file(f"{batch['id']}_error.jsonl", "batch_output",
+                                                      "".join(json.dumps(e) + "\n" for e in err).encode())["id"]
+
     @staticmethod
     async def _write(writer, status: int, content, extra_headers: dict | None = None) -> None:
         data = content if isinstance(content, bytes) else json.dumps(content).encode()
@@ -244,6 +442,17 @@ class FakeOpenAIServer:
         lines += [f"{k}: {v}" for k, v in (extra_headers or {}).items()]
         writer.write(("\r\n".join(lines) + "\r\n\r\n").encode("latin-1") + data)
         await writer.drain()
+
+
+def _multipart(content_type: str, body: bytes) -> dict[str, tuple[str | None, bytes]]:
+    """The fields of a multipart/form-data body: name -> (file name, bytes)."""
+    message = email.parser.BytesParser(policy=email.policy.HTTP).parsebytes(
+        b"Content-Type: " + content_type.encode("latin-1") + b"\r\n\r\n" + body)
+    fields = {}
+    for part in message.iter_parts():
+        name = part.get_param("name", header="content-disposition")
+        fields[name] = (part.get_filename(), part.get_payload(decode=True) or b"")
+    return fields
 
 
 def _fmt(seconds: float) -> str:

@@ -37,7 +37,8 @@ def test_per_query_ceiling_matches_the_strict_ceiling_and_classes_come_from_the_
     errors = _module()
     data = read_captions_jsonl(ucm_dir, split="val")
     best = errors.per_query_ceiling(data)
-    assert best.shape == (len(data.queries),) and best.max() == 1.0
+    assert best.shape == (len(data.queries),) and best.max() == 1.0 and best.min() == 0.0
     assert abs(100 * best.mean() - strict_ceiling(data, (1,))[1]) < 1e-9
+    assert round(100 * best.mean(), 2) == 40.0   # the maximum achievable strict R@1 on UCM val
     classes = errors.image_classes(ucm_dir, data)
     assert len(set(classes)) == 21 and classes[0] == "agricultural"

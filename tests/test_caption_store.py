@@ -6,6 +6,8 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
+
 from cgrs.captioners import Captioner, CaptionOutcome, CaptionStore, prompt_hash, run_captioner
 from cgrs.data import GalleryImage
 
@@ -112,3 +114,60 @@ def test_sigkill_mid_run_loses_and_redoes_nothing(tmp_path, demo_dir):
     assert store.count("test-slow-echo") == 12
     # at most the one image in flight at the kill was asked for twice
     assert len(set(first_run) & set(second_run)) <= 1
+
+
+def _filled_store(path, n=3000):
+    with CaptionStore(path) as store:
+        store.put_many("cap", "ph", [(CaptionOutcome(f"k{i:05d}", text=f"caption text {'x' * 80} {i}"), f"img{i}")
+                                     for i in range(n)])
+    return path.read_bytes()
+
+
+def _run_main(args, capsys):
+    from unittest import mock
+
+    from cgrs.cli import main
+
+    with mock.patch.object(sys, "argv", ["cgrs", *args]), pytest.raises(SystemExit) as exit_:
+        main()
+    captured = capsys.readouterr()
+    return exit_.value.code or 0, captured.out, captured.err
+
+
+def test_truncated_or_garbage_store_says_how_to_recover_and_repair_keeps_what_is_readable(tmp_path, capsys):
+    from cgrs.captioners.store import CaptionStoreError, check_store
+
+    good = _filled_store(tmp_path / "good.sqlite")
+    damaged = {"truncated": good[:len(good) // 2], "garbage": os.urandom(6000)}
+    (tmp_path / "images").mkdir()
+    from PIL import Image
+
+    Image.new("RGB", (8, 8)).save(tmp_path / "images" / "a.jpg")
+    for name, data in damaged.items():
+        cache = tmp_path / name
+        cache.mkdir()
+        db = cache / "captions.sqlite"
+        db.write_bytes(data)
+        with pytest.raises(CaptionStoreError, match="is damaged"):
+            CaptionStore(db)
+        # every command that opens it: exit 2, one line naming the file and the way out, no traceback
+        for args in (["captions", "stats", "--cache-dir", str(cache)], ["captions", "check", "--store", str(db)],
+                     ["caption", "--data", str(tmp_path / "images"), "--captioner", "openai:gpt-4o",
+                      "--base-url", "http://127.0.0.1:1/v1", "--cache-dir", str(cache)]):
+            code, _, err = _run_main(args, capsys)
+            assert code == 2 and "Traceback" not in err, err
+            (line,) = [x for x in err.splitlines() if x.strip()]
+            assert line.startswith(f"error: caption store {db} is damaged") and "cgrs captions repair" in line
+        code, out, _ = _run_main(["captions", "repair", "--store", str(db)], capsys)
+        assert code == 0 and "repaired caption store" in out
+        assert check_store(db).ok and list(cache.glob("captions.sqlite.damaged-*"))
+        with CaptionStore(db) as store:
+            rows = list(store.iter_all())
+            if name == "truncated":  # a good part of the rows survive, each intact
+                assert 500 < len(rows) < 3000
+                assert all(r.caption == f"caption text {'x' * 80} {int(r.image_key[1:])}" for r in rows)
+            else:
+                assert rows == []
+            store.put("cap", "ph", CaptionOutcome("new", text="works again"))
+        code, out, _ = _run_main(["captions", "check", "--store", str(db)], capsys)
+        assert code == 0 and "is intact" in out

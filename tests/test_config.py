@@ -9,7 +9,7 @@ from cgrs.pipeline import PipelineConfig
 def test_defaults_are_the_paper_and_the_embedded_models():
     cfg = PipelineConfig()
     assert (cfg.encoder, cfg.captioner, cfg.text_encoder, cfg.index) == ("lite", "retrieval", "minilm", "exact")
-    assert (cfg.top_k, cfg.alpha) == (20, 0.3)
+    assert (cfg.top_k, cfg.alpha) == (20, None)  # None: the calibrated alpha, else the paper's 0.3
     assert cfg.resolved_normalization() == "none"
     assert PipelineConfig(rescorer="geotext-itm:x.pth").resolved_normalization() == "minmax"
     assert PipelineConfig(normalization="zscore", rescorer="x").resolved_normalization() == "zscore"

@@ -9,7 +9,7 @@ import torch
 
 from cgrs.encoders import ENCODERS
 from cgrs.errors import DataError
-from cgrs.training.geotext import GeoTextTrainConfig, linear_schedule, train_geotext
+from cgrs.training.geotext import GeoTextTrainConfig, _Run, train_geotext
 from cgrs.training.geotext_data import EpochSampler, read_train_json
 from test_geotext_helpers import make_train_folder, minilm_dir, one_thread, save_tiny_checkpoint  # noqa: F401
 
@@ -91,9 +91,16 @@ def test_bad_training_inputs_are_named(train_file, init_ckpt, tmp_path):
         train_geotext(_config(train_file, init_ckpt, tmp_path / "x", batch_size=12, grad_accum=2))
 
 
-def test_schedule_and_sampler():
-    factor = linear_schedule(10, 2)
-    assert [round(factor(s), 3) for s in (0, 1, 2, 6, 10)] == [0.0, 0.5, 1.0, 0.5, 0.0]
+def test_schedule_and_sampler(train_file, tmp_path):
+    # 12 records, batch 4, 10 epochs -> 30 steps; warm-up 0.2 -> 6 steps up from 0, then linear down to 0
+    run = _Run(GeoTextTrainConfig(data=train_file, output=tmp_path, tokenizer=str(minilm_dir()), model_config="tiny",
+                                  batch_size=4, epochs=10, warmup=0.2, lr=1.0, num_workers=0, device="cpu"))
+    lrs = []
+    for _ in range(31):
+        lrs.append(run.scheduler.get_last_lr()[0])
+        run.optimizer.step()
+        run.scheduler.step()
+    assert [round(lrs[s], 3) for s in (0, 3, 6, 18, 30)] == [0.0, 0.5, 1.0, 0.5, 0.0]
     sampler = EpochSampler(10, seed=1, rank=1, world=3)
     sampler.set_epoch(2)
     share = list(sampler)

@@ -266,3 +266,63 @@ def test_captions_show_export_and_stats_commands(tmp_path):
     stats = runner.invoke(app, ["captions", "stats", "--cache-dir", str(cache), "--json"])
     (row,) = json.loads(stats.output)
     assert (row["captions"], row["failures"]) == (2, 1) and row["prompt_tokens"] > 0
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def run_main(args: list[str], capsys) -> tuple[int, str, str]:
+    """The real CLI entry point in this process: (exit code, stdout, stderr)."""
+    from unittest import mock
+
+    from cgrs.cli import main
+
+    with mock.patch.object(sys, "argv", ["cgrs", *args]), pytest.raises(SystemExit) as exit_:
+        main()
+    captured = capsys.readouterr()
+    return exit_.value.code or 0, captured.out, captured.err
+
+
+def error_lines(err: str) -> list[str]:
+    assert "Traceback" not in err
+    return [line for line in err.splitlines() if line.startswith("error:")]
+
+
+def test_nothing_listening_stops_at_once_and_exits_nonzero(tmp_path, capsys):
+    (tmp_path / "images").mkdir()
+    make_gallery(tmp_path / "images", 20)
+    cache = tmp_path / "cache"
+    url = f"http://127.0.0.1:{_free_port()}/v1"
+    code, _, err = run_main(["caption", "--data", str(tmp_path / "images"), "--captioner", "openai:gpt-4o",
+                             "--base-url", url, "--cache-dir", str(cache)], capsys)
+    (line,) = error_lines(err)
+    assert code == 2 and f"cannot connect to {url}" in line and "none answered" in line
+    with CaptionStore(cache / "captions.sqlite") as store:  # no image was marked failed for a dead server
+        assert store.failures() == [] and store.runs()[-1]["note"].startswith("stopped")
+
+
+def test_the_same_failure_in_a_row_stops_the_run(tmp_path):
+    images = make_gallery(tmp_path, 30)
+    with FakeOpenAIServer(default_action="400") as server, CaptionStore(tmp_path / "c.sqlite") as store:
+        with pytest.raises(CaptionAbort, match="10 images in a row failed with the same reason.*HTTP 400: Invalid image"):
+            run_captioner(captioner(server, concurrency=2), images, store)
+        assert 10 <= len(store.failures()) < 30 and len(server.stats.records) < 30
+
+
+def test_a_run_that_leaves_failed_images_exits_1_and_says_why(tmp_path, capsys):
+    (tmp_path / "images").mkdir()
+    images = make_gallery(tmp_path / "images", 3)
+    d = digests(images)
+    with FakeOpenAIServer(script={d[1]: ["400"]}) as server:
+        args = ["caption", "--data", str(tmp_path / "images"), "--captioner", "openai:gpt-4o", "--base-url",
+                server.base_url, "--cache-dir", str(tmp_path / "cache")]
+        code, _, err = run_main(args, capsys)
+        (line,) = error_lines(err)
+        assert code == 1 and "1 of 3 images failed (1 x HTTP 400: Invalid image data (invalid_image))" in line
+        code, _, err = run_main(args, capsys)  # the rerun retries it, and this time it succeeds
+        assert code == 0 and error_lines(err) == []

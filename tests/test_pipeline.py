@@ -113,7 +113,7 @@ def test_search_scores_ranks_and_captions(pipe, small):
         assert h.caption and h.caption_score is not None
         assert h.final_score == pytest.approx(0.3 * h.coarse_score + 0.7 * h.caption_score, abs=1e-5)
     assert "residential" in hits[0].image_id
-    assert set(result.timings_ms) == {"encode_query", "stage1", "captions", "rerank"}
+    assert set(result.timings_ms) == {"encode_query", "stage1", "captions", "caption_scores", "rerank"}
 
 
 def test_hf_encoder_runs_through_the_pipeline(tiny_clip, small, tmp_path):
@@ -139,7 +139,7 @@ def test_cli_evaluate_writes_the_json_contract(small_gallery, tmp_path):
 
 
 @pytest.mark.parametrize("args, message", [
-    (["evaluate", "--encoder", "bogus"], "error: unknown encoder backend 'bogus'; known:"),
+    (["evaluate", "--encoder", "bogus"], "error: unknown encoder backend 'bogus'"),
     (["index", "--data", "/nonexistent/gallery.jsonl"], "error: file not found: /nonexistent/gallery.jsonl"),
 ])
 def test_cli_errors_are_one_clear_line(args, message):

@@ -26,8 +26,9 @@ from cgrs.data.images import load_image
 from cgrs.encoders import ENCODERS, DualEncoder, l2_normalize
 from cgrs.errors import DataError
 from cgrs.executors import EXECUTORS
-from cgrs.executors.ray_executor import RayExecutor, RayOptions
+from cgrs.executors.ray_executor import CaptionWorker, EmbedWorker, RayExecutor, RayOptions
 from cgrs.pipeline import Pipeline, PipelineConfig
+from cgrs.registry import Options
 
 pytestmark = pytest.mark.filterwarnings("ignore:.*deprecated.*:DeprecationWarning")  # Ray Data's own settings
 
@@ -95,9 +96,22 @@ class TinyCaptioner(Captioner):
         return out
 
 
+class TinyEncoderOptions(Options):
+    die_once: str | None = None
+    log: str | None = None
+    device: str | None = None
+
+
+class TinyCaptionerOptions(Options):
+    die_once: str | None = None
+    log: str | None = None
+    delay: float = 0.0
+    prompt: str = PAPER_PROMPT
+
+
 if "ray-test" not in ENCODERS.names():
-    ENCODERS.register("ray-test", "test double")(TinyEncoder)
-    CAPTIONERS.register("ray-test", "test double")(TinyCaptioner)
+    ENCODERS.register("ray-test", "test double", options=TinyEncoderOptions, argument=None)(TinyEncoder)
+    CAPTIONERS.register("ray-test", "test double", options=TinyCaptionerOptions, argument=None)(TinyCaptioner)
 
 
 def _images(n: int = N_IMAGES) -> list[GalleryImage]:
@@ -114,8 +128,26 @@ def test_executor_registry_and_options():
     assert {"local", "ray"} <= set(EXECUTORS.names())
     with pytest.raises(DataError, match="num_gpu"):
         EXECUTORS.create("ray", num_gpu=1)
-    opts = RayOptions.parse({"num_gpus": 0.5, "batch_size": 8, "worker_imports": "a,b"})
+    opts = RayOptions(num_gpus="0.5", batch_size="8", worker_imports="a,b")  # -O style text converts
     assert opts.num_gpus == 0.5 and opts.worker_imports == ["a", "b"]
+
+
+def test_workers_build_one_model_from_the_config_not_a_pipeline(tmp_path):
+    """What an actor does, in this process: the factory builds the encoder (or captioner) from the driver's
+    config; a bad option comes back as the driver's one-line error instead of a dead actor."""
+    images = _images(3)
+    batch = {"key": np.asarray([im.key for im in images]), "image_id": np.asarray([im.image_id for im in images]),
+             "path": np.asarray([str(im.path) for im in images])}
+    config = PipelineConfig(encoder="ray-test", captioner="ray-test", cache_dir=tmp_path).model_dump(mode="json")
+    embed = EmbedWorker(config)
+    assert embed.fatal == "" and isinstance(embed.encoder, TinyEncoder) and not hasattr(embed, "pipeline")
+    out = embed(batch)
+    assert out["vector"].shape == (3, TinyEncoder.dim) and set(out["encoder_id"]) == {TinyEncoder.id}
+    caption = CaptionWorker(config)
+    assert caption.fatal == "" and caption(batch)["ok"].all()
+    assert not (tmp_path / "captions.sqlite").exists() and not (tmp_path / "embeddings").exists()  # workers never write
+    bad = EmbedWorker({**config, "encoder_options": {"die": "x"}})
+    assert bad.encoder is None and bad.fatal.startswith("DataError\tencoder 'ray-test': unknown option 'die'")
 
 
 class _FakeRay:

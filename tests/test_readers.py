@@ -128,3 +128,29 @@ def test_geotext_official_off_by_one_labels(tmp_path, demo_dir):
     data = read_geotext_json(_geotext(tmp_path, demo_dir), off_by_one=True)
     # 0839 x2 then 0840 x1: with the quirk, 0840's only image joins 0839's group
     assert data.relevance["building"][0] == {"0839/image-0.jpeg", "0839/image-1.jpeg", "0840/image-0.jpeg"}
+
+
+def test_a_non_utf8_byte_names_file_line_and_column(tmp_path, demo_dir):
+    image = next((demo_dir / "images").iterdir())
+    (tmp_path / "a.jpg").write_bytes(image.read_bytes())
+    good = json.dumps({"image": "a.jpg", "captions": ["a red roof"], "split": "val"}).encode()
+    (tmp_path / "captions.jsonl").write_bytes(b"\xef\xbb\xbf" + good + b"\n" + b'{"image": "b\xe9.jpg"}\n')
+    with pytest.raises(DataError) as info:
+        read_captions_jsonl(tmp_path)
+    assert str(info.value) == f"{tmp_path / 'captions.jsonl'}:2: not UTF-8 (byte 0xe9 at column 13); save the file as UTF-8"
+
+
+def _geotext_file(tmp_path, demo_dir, records) -> Path:
+    image = next((demo_dir / "images").iterdir())
+    (tmp_path / "a.jpg").write_bytes(image.read_bytes())
+    file = tmp_path / "test.json"
+    file.write_text(json.dumps(records))
+    return file
+
+
+def test_geotext_without_records_or_with_a_repeated_image_id_is_refused(tmp_path, demo_dir):
+    with pytest.raises(DataError, match=r"test.json: no records"):
+        read_geotext_json(_geotext_file(tmp_path, demo_dir, []))
+    record = {"image_id": "0001/a.jpg", "image": "a.jpg", "caption": ["a roof"]}
+    with pytest.raises(DataError, match=r"test.json: record 2: field 'image_id': duplicate '0001/a.jpg' \(first in record 0\)"):
+        read_geotext_json(_geotext_file(tmp_path, demo_dir, [record, record | {"image_id": "0002/a.jpg"}, record]))

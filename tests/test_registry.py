@@ -38,3 +38,17 @@ def test_every_role_has_its_backends():
     for registry in (ENCODERS, INDEXES, CAPTIONERS, TEXT_ENCODERS, RESCORERS):
         with pytest.raises(UnknownBackendError, match=f"unknown {registry.role} backend 'bogus'"):
             registry.create("bogus")
+
+
+def test_open_dataset_dispatches_through_the_readers_detect(tmp_path, demo_dir):
+    from cgrs.data import open_dataset
+
+    (tmp_path / "plain").mkdir()
+    assert READERS.detect(demo_dir) == "captions-jsonl"
+    assert READERS.detect(tmp_path / "test.json") == "geotext"
+    assert READERS.detect(tmp_path / "plain") == "folder"
+    assert READERS.detect(tmp_path / "notes.txt") is None
+    assert len(open_dataset(demo_dir, "val").images) == 210
+    image = next((demo_dir / "images").iterdir())
+    (tmp_path / "plain" / image.name).write_bytes(image.read_bytes())
+    assert [im.image_id for im in open_dataset(tmp_path / "plain").images] == [image.stem]

@@ -345,3 +345,36 @@ def test_a_vanished_gallery_file_is_a_500_that_does_not_leak_its_path(pipe_and_g
             r = c.get(f"/api/images/{images[0].image_id}", params=params)
             assert r.status_code == 500 and "cannot be read" in r.json()["message"]
             assert str(tmp_path) not in r.text
+
+
+# -- HEAD answers like GET, without a body -----------------------------------------------------------
+def _head_targets(pipe_and_gallery) -> list[str]:
+    _, gallery = pipe_and_gallery
+    image = gallery.images[0].image_id
+    return ["/api/health", "/api/search?q=a%20dense%20forest&k=5", f"/api/images/{image}",
+            f"/api/images/{image}?size=32", "/", "/openapi.json", "/static/app.js", "/api/images/nosuchimage",
+            "/api/search?q=%20%20"]
+
+
+def test_head_on_get_endpoints_is_get_without_a_body(client, pipe_and_gallery):
+    for target in _head_targets(pipe_and_gallery):
+        got, head = client.get(target), client.head(target)
+        assert head.status_code == got.status_code, (target, head.status_code, got.status_code)
+        assert head.content == b"", target
+        same = ("content-type",) if target.startswith("/api/search") else ("content-type", "content-length")
+        for name in same:  # (a search answer says whether it was cached: its length may differ by a byte)
+            assert head.headers.get(name) == got.headers.get(name), (target, name)
+    assert client.post("/api/health").status_code == 405  # only HEAD is added
+
+
+def test_head_over_a_real_socket(live, pipe_and_gallery):
+    host, port = live
+    for target in ("/api/health", f"/api/images/{pipe_and_gallery[1].images[0].image_id}"):
+        with socket.create_connection((host, port), timeout=10) as s:
+            s.sendall(f"HEAD {target} HTTP/1.1\r\nHost: {host}\r\nConnection: close\r\n\r\n".encode())
+            data = b""
+            while chunk := s.recv(65536):
+                data += chunk
+        head, _, body = data.partition(b"\r\n\r\n")
+        assert head.split(b" ", 2)[1] == b"200" and body == b"", (target, data[:200])
+        assert int(re.search(rb"content-length: (\d+)", head, re.I).group(1)) > 0

@@ -12,6 +12,10 @@ from .errors import DataError
 
 
 def read_text(path: str | Path, what: str = "file") -> str:
+    """The UTF-8 text of ``path``; ``DataError`` naming the file (as ``what``) when it is missing or unreadable.
+
+    ``read_text("q.txt", "queries file")`` -> its text, or ``DataError: queries file not found: q.txt``.
+    """
     try:
         return Path(path).read_text(encoding="utf-8")
     except FileNotFoundError as exc:
@@ -21,6 +25,7 @@ def read_text(path: str | Path, what: str = "file") -> str:
 
 
 def load_toml(path: str | Path, what: str = "config file") -> dict[str, Any]:
+    """The parsed TOML file; ``DataError`` naming the file on a read or syntax error (``load_toml("cgrs.toml")``)."""
     text = read_text(path, what)
     try:
         return tomllib.loads(text)
@@ -29,6 +34,7 @@ def load_toml(path: str | Path, what: str = "config file") -> dict[str, Any]:
 
 
 def load_json(path: str | Path, what: str = "file") -> Any:
+    """The parsed JSON file; ``DataError`` naming the file, line and column on a syntax error."""
     text = read_text(path, what)
     try:
         return json.loads(text)

@@ -9,7 +9,9 @@ The server takes a zip holding ``submission.txt`` at its root.
 
 from __future__ import annotations
 
+import os
 import re
+import tempfile
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -47,14 +49,41 @@ def _items(rankings: Mapping[str, Sequence[str]] | Iterable[tuple[str, Sequence[
     return list(rankings.items()) if isinstance(rankings, Mapping) else list(rankings)
 
 
-def write_submission(path: str | Path, rankings: Mapping[str, Sequence[str]] | Iterable[tuple[str, Sequence[str]]],
-                     top_k: int = TOP_K, gallery_ids: Collection[str] | None = None) -> Path:
-    """Write ``submission.txt`` from ranked image ids per query id (best first, in query order).
+def check_submission_inputs(query_ids: Sequence[str], gallery_names: Collection[str], top_k: int = TOP_K,
+                            queries_file: str | Path = "queries file", gallery: str | Path = "gallery") -> None:
+    """Before any ranking: every query id maps to a distinct ``q<number>`` and every gallery name is a
+    Track 4 image id (``image_<hex>``, no extension), and the gallery holds ``top_k`` images; else one
+    DataError line naming the file or folder and the first offenders.
+
+    Example:
+        >>> check_submission_inputs(["q_00001"], [f"image_{n:04x}" for n in range(10)])
+    """
+    bad_queries = [q for q in query_ids if not _QUERY.match(submission_query_id(q))]
+    if bad_queries:
+        raise DataError(f"{queries_file}: {len(bad_queries)} query id(s) are not q_<number>, q<number> or <number> "
+                        f"(e.g. {', '.join(map(repr, bad_queries[:3]))}); the submission cannot name them")
+    first: dict[str, str] = {}
+    for query_id in query_ids:
+        qid = submission_query_id(query_id)
+        if qid in first:
+            raise DataError(f"{queries_file}: queries {first[qid]!r} and {query_id!r} both map to submission id {qid!r}")
+        first[qid] = query_id
+    names = list(gallery_names)
+    bad_images = [n for n in names if not _IMAGE.match(n)]
+    if bad_images:
+        raise DataError(f"{gallery}: {len(bad_images)} of {len(names)} image names are not Track 4 ids image_<hex> "
+                        f"(e.g. {', '.join(map(repr, bad_images[:3]))}); a submission lists the track's own file names")
+    if len(names) < top_k:
+        raise DataError(f"{gallery}: {len(names)} images, fewer than the {top_k} a submission line lists")
+
+
+def submission_text(rankings: Mapping[str, Sequence[str]] | Iterable[tuple[str, Sequence[str]]],
+                    top_k: int = TOP_K) -> str:
+    """The ``submission.txt`` content for ranked image ids per query id (best first, in query order).
 
     Query ids are mapped with ``submission_query_id``, image ids lose their extension; each query
-    needs ``top_k`` distinct images. The written file is validated before returning.
+    needs ``top_k`` distinct images.
     """
-    file = Path(path)
     lines = []
     seen: dict[str, str] = {}
     for query_id, ranked in _items(rankings):
@@ -74,9 +103,37 @@ def write_submission(path: str | Path, rankings: Mapping[str, Sequence[str]] | I
         lines.append(f"{qid} {' '.join(ids)}\n")
     if not lines:
         raise DataError("no queries to write into the submission")
-    file.parent.mkdir(parents=True, exist_ok=True)
-    file.write_text("".join(lines), encoding="utf-8")
-    validate_submission(file, gallery_ids=gallery_ids, top_k=top_k)
+    return "".join(lines)
+
+
+def _write_atomic(path: Path, write) -> None:
+    """``write(temp path)``, then rename onto ``path``: a crash or an error leaves no partial file."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    handle, name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    os.close(handle)
+    tmp = Path(name)
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def write_submission(path: str | Path, rankings: Mapping[str, Sequence[str]] | Iterable[tuple[str, Sequence[str]]],
+                     top_k: int = TOP_K, gallery_ids: Collection[str] | None = None,
+                     expected_queries: Sequence[str] | None = None) -> Path:
+    """Write ``submission.txt`` from ranked image ids per query id (best first, in query order).
+
+    The text is validated (``validate_submission_text``) before anything is written, then written to a
+    temporary file and renamed: an invalid submission never reaches ``path``.
+
+    Example:
+        >>> write_submission("out/submission.txt", {"q_00001": ids})  # doctest: +SKIP
+    """
+    file = Path(path)
+    text = submission_text(rankings, top_k)
+    validate_submission_text(text, file, expected_queries, gallery_ids, top_k)
+    _write_atomic(file, lambda tmp: tmp.write_text(text, encoding="utf-8"))
     return file
 
 
@@ -95,9 +152,8 @@ def validate_submission(path: str | Path, expected_queries: Sequence[str] | None
     """Check a ``submission.txt``; raise DataError listing the problems, each naming line and field.
 
     Always checked: ``top_k + 1`` space-separated fields per line, field 1 ``q<number>`` without
-    leading zeros, no repeated query, image ids without an extension and not repeated within a
-    line, a final newline. With ``gallery_ids``: every image id is one of them (else ids must look
-    like ``image_<hex>``). With ``expected_queries`` (ids of the queries file, either form): each
+    leading zeros, no repeated query, image ids of the form ``image_<hex>`` without an extension and
+    not repeated within a line, a final newline. With ``gallery_ids``: every image id is one of them. With ``expected_queries`` (ids of the queries file, either form): each
     appears exactly once.
     """
     file = Path(path)
@@ -105,11 +161,23 @@ def validate_submission(path: str | Path, expected_queries: Sequence[str] | None
         raw = file.read_bytes()
     except FileNotFoundError as exc:
         raise DataError(f"submission file not found: {file}") from exc
-    problems: list[str] = []
+    except IsADirectoryError as exc:
+        raise DataError(f"{file}: is a folder; give the submission file, e.g. {file / FILE_NAME}") from exc
+    except OSError as exc:
+        raise DataError(f"cannot read the submission {file}: {exc.strerror or exc}") from exc
     try:
         text = raw.decode("utf-8")
     except UnicodeDecodeError as exc:
         raise DataError(f"{file}: not UTF-8 text ({exc})") from exc
+    return validate_submission_text(text, file, expected_queries, gallery_ids, top_k, max_problems)
+
+
+def validate_submission_text(text: str, file: str | Path = FILE_NAME, expected_queries: Sequence[str] | None = None,
+                             gallery_ids: Collection[str] | None = None, top_k: int = TOP_K,
+                             max_problems: int = 10) -> SubmissionCheck:
+    """``validate_submission`` on the text of a submission (``file`` names it in messages)."""
+    file = Path(file)
+    problems: list[str] = []
     if not text:
         raise DataError(f"{file}: empty file")
     if not text.endswith("\n"):
@@ -143,10 +211,10 @@ def validate_submission(path: str | Path, expected_queries: Sequence[str] | None
             label = f"{where}, field {position} (image {position - 1})"
             if strip_extension(image_id) != image_id:
                 problems.append(f"{label}: {image_id!r} has a file extension; write {strip_extension(image_id)!r}")
+            elif not _IMAGE.match(image_id):
+                problems.append(f"{label}: {image_id!r} is not an image id of the form image_<hex>")
             elif gallery is not None and image_id not in gallery:
                 problems.append(f"{label}: {image_id!r} is not an image of the gallery")
-            elif gallery is None and not _IMAGE.match(image_id):
-                problems.append(f"{label}: {image_id!r} is not an image id of the form image_<hex>")
             if image_id in seen_images:
                 problems.append(f"{label}: {image_id!r} repeats field {seen_images[image_id]}")
             else:
@@ -169,19 +237,25 @@ def validate_submission(path: str | Path, expected_queries: Sequence[str] | None
 
 def zip_submission(path: str | Path, zip_path: str | Path | None = None, expected_queries: Sequence[str] | None = None,
                    gallery_ids: Collection[str] | None = None, top_k: int = TOP_K) -> Path:
-    """Validate ``path`` and write the zip the server takes: ``submission.txt`` at its root."""
+    """Validate ``path`` and write the zip the server takes: ``submission.txt`` at its root (written to a
+    temporary file and renamed)."""
     file = Path(path)
     validate_submission(file, expected_queries, gallery_ids, top_k)
     target = Path(zip_path) if zip_path else file.with_suffix(".zip")
-    with zipfile.ZipFile(target, "w", compression=zipfile.ZIP_DEFLATED) as archive:
-        archive.write(file, arcname=FILE_NAME)
+
+    def write(tmp: Path) -> None:
+        with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED) as archive:
+            archive.write(file, arcname=FILE_NAME)
+
+    _write_atomic(target, write)
     return target
 
 
 def make_submission(rankings: Mapping[str, Sequence[str]] | Iterable[tuple[str, Sequence[str]]], output_dir: str | Path,
                     expected_queries: Sequence[str] | None = None, gallery_ids: Collection[str] | None = None,
                     top_k: int = TOP_K) -> tuple[Path, Path]:
-    """``output_dir/submission.txt`` and ``output_dir/submission.zip``, validated."""
+    """``output_dir/submission.txt`` and ``output_dir/submission.zip``, validated (against the queries and
+    the gallery, if given) before either is written."""
     out = Path(output_dir)
-    txt = write_submission(out / FILE_NAME, rankings, top_k, gallery_ids)
+    txt = write_submission(out / FILE_NAME, rankings, top_k, gallery_ids, expected_queries)
     return txt, zip_submission(txt, out / "submission.zip", expected_queries, gallery_ids, top_k)

@@ -73,6 +73,15 @@ class Captioner(ABC):
         """Offered by the pipeline: image embeddings it already stored. A captioner that works from a
         dual encoder's embeddings (``retrieval``) reuses them instead of encoding the images again."""
 
+    def estimate_tokens(self, image_size: tuple[int, int] | None = None) -> tuple[int, int] | None:
+        """Upper-bound (prompt, completion) tokens of one request, for cost plans; None where tokens
+        cost nothing (local models). ``image_size`` (width, height) when known, else the worst case."""
+        return None
+
+    async def aclose(self) -> None:
+        """Release what is bound to the event loop of a run (an async HTTP client); the runner awaits
+        it when the run's loop ends."""
+
     def close(self) -> None:
         """Release clients or models."""
 

@@ -9,8 +9,8 @@ and captions in batches on CPU or GPU (bf16, else fp16, on GPU by default). Two 
   unconditionally (the captioner's prompt is then the empty string, so the store key says so); a
   ``prefix`` (or an explicit prompt) is fed as the text the caption continues.
 
-The model loads on the first batch, so ``id`` (model + revision or folder fingerprint + every
-generation setting) and a dry run need no weights. Device, dtype and batch size are not in the id:
+The model loads on the first batch, so ``id`` (model + resolved hub commit or folder content digest +
+every generation setting) and a dry run need no weights. Device, dtype and batch size are not in the id:
 they change numerics only, and a store filled on a GPU must serve evaluation on a CPU.
 """
 
@@ -19,14 +19,16 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
+
+from pydantic import Field
 
 from ..data.images import load_image
 from ..errors import DataError, ImageLoadError, ModelLoadError
+from ..fingerprint import hub_revision, weights_fingerprint
+from ..registry import Options, validate_options
 from .base import CAPTIONERS, Captioner, CaptionJob, CaptionOutcome
-from .options import config_from_options
 from .prompts import PAPER_MAX_TOKENS, PAPER_PROMPT
 from .runner import CaptionAbort
 
@@ -36,39 +38,34 @@ CLASSIC_MODEL_TYPES = {"blip", "blip-2", "git"}
 NESTED_IMAGE_MODEL_TYPES = {"idefics", "idefics2", "idefics3", "smolvlm", "mllama"}  # images per sample as lists
 
 
-@dataclass
-class TransformersConfig:
+class TransformersConfig(Options):
     """Options of the ``transformers`` captioner (``model`` comes from the spec)."""
 
-    model: str = ""
+    model: str = Field(..., min_length=1)   # transformers:<hub id or local folder>
     revision: str | None = None
     device: str | None = None            # None: cuda when available, else cpu
-    dtype: str = "auto"                  # auto | float32 | float16 | bfloat16 (auto: bf16/fp16 on GPU, fp32 on CPU)
-    batch_size: int = 8
-    max_new_tokens: int = PAPER_MAX_TOKENS
+    dtype: Literal["auto", "float32", "float16", "bfloat16"] = "auto"  # auto: bf16/fp16 on GPU, fp32 on CPU
+    batch_size: int = Field(8, ge=1)
+    max_new_tokens: int = Field(PAPER_MAX_TOKENS, ge=1)
     do_sample: bool = False              # False: greedy (or beam search with num_beams > 1)
-    temperature: float = 1.0             # sampling only
-    top_p: float = 1.0                   # sampling only
-    top_k: int | None = None             # sampling only
-    num_beams: int = 1
-    repetition_penalty: float = 1.0
+    temperature: float = Field(1.0, gt=0)  # sampling only
+    top_p: float = Field(1.0, gt=0, le=1)  # sampling only
+    top_k: int | None = Field(None, ge=1)  # sampling only
+    num_beams: int = Field(1, ge=1)
+    repetition_penalty: float = Field(1.0, gt=0)
     seed: int = 0                        # sampling only (greedy decoding does not depend on it)
-    longest_side: int | None = None      # downscale images to this longest side before the processor
+    longest_side: int | None = Field(None, ge=8)  # downscale images to this longest side before the processor
     prefix: str | None = None            # classic captioners: text the caption continues
     chat_template: str | None = None     # a Jinja template (or a file) for a processor without one
     trust_remote_code: bool = False
     attn_implementation: str | None = None
 
-    def __post_init__(self) -> None:
-        if not self.model:
-            raise DataError("transformers captioner: no model (use transformers:<hub id or local folder>)")
-        if self.dtype not in ("auto", "float32", "float16", "bfloat16"):
-            raise DataError(f"transformers captioner option dtype: auto | float32 | float16 | bfloat16, got {self.dtype!r}")
-        for name in ("batch_size", "max_new_tokens", "num_beams"):
-            if getattr(self, name) < 1:
-                raise DataError(f"transformers captioner option {name}: must be >= 1, got {getattr(self, name)}")
-        if self.longest_side is not None and self.longest_side < 8:
-            raise DataError(f"transformers captioner option longest_side: must be >= 8, got {self.longest_side}")
+
+class TransformersOptions(TransformersConfig):
+    """Everything ``transformers:<model>`` accepts: the config (``model`` from the spec) plus the prompt."""
+
+    model: str | None = None
+    prompt: str | None = None
 
 
 def _fmt(value: Any) -> str:
@@ -79,26 +76,13 @@ def _fmt(value: Any) -> str:
     return str(value)
 
 
-def folder_fingerprint(folder: Path) -> str:
-    """A short hash of a local model folder's config and weight files (names and sizes): a
-    retrained model saved to the same folder gets a new captioner id."""
-    digest = hashlib.sha256()
-    for name in ("config.json", "generation_config.json"):
-        path = folder / name
-        if path.exists():
-            digest.update(path.read_bytes())
-    for path in sorted(folder.iterdir()):
-        if path.suffix in (".safetensors", ".bin", ".pt", ".pth", ".gguf"):
-            digest.update(f"{path.name}:{path.stat().st_size}".encode())
-    return digest.hexdigest()[:10]
-
-
-def _model_type(model: str, revision: str | None, trust_remote_code: bool) -> str:
+def _model_type(model: str, revision: str | None, trust_remote_code: bool) -> tuple[str, str | None]:
+    """(model_type, hub commit or None) from the model's config, without loading weights."""
     folder = Path(model).expanduser()
     if folder.is_dir():
         config = folder / "config.json"
         try:
-            return str(json.loads(config.read_text(encoding="utf-8")).get("model_type", ""))
+            return str(json.loads(config.read_text(encoding="utf-8")).get("model_type", "")), None
         except FileNotFoundError:
             raise ModelLoadError(f"model folder {folder} has no config.json (save it with save_pretrained)") from None
         except ValueError as exc:
@@ -108,7 +92,8 @@ def _model_type(model: str, revision: str | None, trust_remote_code: bool) -> st
     try:
         from transformers import AutoConfig
 
-        return str(AutoConfig.from_pretrained(model, revision=revision, trust_remote_code=trust_remote_code).model_type)
+        config = AutoConfig.from_pretrained(model, revision=revision, trust_remote_code=trust_remote_code)
+        return str(config.model_type), hub_revision(model, revision, config)
     except Exception as exc:
         raise ModelLoadError(f"cannot read the config of {model!r} (a hub id or a local folder): {exc}") from exc
 
@@ -121,7 +106,7 @@ class TransformersCaptioner(Captioner):
     def __init__(self, config: TransformersConfig, prompt: str | None = None) -> None:
         self.config = config
         self.batch_size = config.batch_size
-        self.model_type = _model_type(config.model, config.revision, config.trust_remote_code)
+        self.model_type, self._commit = _model_type(config.model, config.revision, config.trust_remote_code)
         self.classic = self.model_type in CLASSIC_MODEL_TYPES
         if self.classic:
             if prompt and prompt != PAPER_PROMPT and config.prefix is None:
@@ -141,9 +126,10 @@ class TransformersCaptioner(Captioner):
     def _make_id(self) -> str:
         c = self.config
         folder = Path(c.model).expanduser()
-        name = f"{folder.resolve().name}#{folder_fingerprint(folder)}" if folder.is_dir() else c.model
-        if c.revision:
-            name += f"@{c.revision}"
+        if folder.is_dir():
+            name = f"{folder.resolve().name}#{weights_fingerprint(folder, length=10)}"
+        else:  # the commit the hub resolved the revision to: new weights under the same name get a new id
+            name = f"{c.model}@{self._commit or weights_fingerprint(c.model, c.revision)}"
         parts = [f"max_new_tokens={c.max_new_tokens}", f"do_sample={_fmt(c.do_sample)}"]
         if c.do_sample:
             parts += [f"temperature={_fmt(c.temperature)}", f"top_p={_fmt(c.top_p)}", f"seed={c.seed}"]
@@ -317,9 +303,10 @@ class TransformersCaptioner(Captioner):
         self._processor = None
 
 
-@CAPTIONERS.register("transformers", "local VLM via transformers (Qwen2-VL, SmolVLM, LLaVA, BLIP, GIT): transformers:<hub id or folder>")
+@CAPTIONERS.register("transformers", "local VLM via transformers (Qwen2-VL, SmolVLM, LLaVA, BLIP, GIT): transformers:<hub id or folder>",
+                     options=TransformersOptions, argument="hub id or local folder", required=True)
 def transformers_captioner(model: str | None = None, prompt: str | None = None, **options: Any) -> TransformersCaptioner:
+    """A local VLM captioner (``TransformersOptions``); the model loads on the first batch."""
     if model:
         options["model"] = model
-    config = config_from_options(TransformersConfig, "transformers captioner", options)
-    return TransformersCaptioner(config, prompt)
+    return TransformersCaptioner(validate_options(TransformersConfig, options, "captioner 'transformers'"), prompt)

@@ -7,7 +7,7 @@ data URL, resized to ``longest_side``. Requests run ``concurrency`` at a time un
 requests- and tokens-per-minute limits; 429s, 5xx, timeouts, dropped connections and malformed
 bodies are retried with exponential backoff and jitter (a ``Retry-After`` is honoured and pauses
 every worker), a 4xx that cannot succeed is not retried, and an error that would fail every
-request (a bad key, an unknown model) stops the run.
+request (a bad key, an unknown model, a server nobody answers at) stops the run.
 
 The API key is read from the environment variable ``api_key_env`` when the client is created:
 it is never part of the config, the captioner id, the store, or a message.
@@ -24,14 +24,16 @@ import math
 import os
 import random
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
+
+from pydantic import Field, field_validator
 
 from ..data.images import load_image
 from ..errors import ImageLoadError
+from ..registry import Options, validate_options
 from .base import CAPTIONERS, Captioner, CaptionJob, CaptionOutcome
-from .options import config_from_options
 from .prompts import PAPER_MAX_TOKENS, PAPER_PROMPT
 from .ratelimit import WindowLimiter
 from .runner import CaptionAbort
@@ -39,54 +41,45 @@ from .runner import CaptionAbort
 log = logging.getLogger(__name__)
 
 
-@dataclass
-class OpenAIConfig:
+class OpenAIConfig(Options):
     """Options of the ``openai`` captioner (``model`` comes from the spec ``openai:<model>``)."""
 
-    model: str = "gpt-4o"
+    model: str = Field("gpt-4o", min_length=1)
     base_url: str | None = None          # None: api.openai.com (or $OPENAI_BASE_URL)
     api_key_env: str = "OPENAI_API_KEY"  # the variable's name; its value is read once, never kept in config
-    max_tokens: int = PAPER_MAX_TOKENS
-    max_tokens_param: str = "max_tokens"  # "max_completion_tokens" for models that reject max_tokens
+    max_tokens: int = Field(PAPER_MAX_TOKENS, ge=1)
+    max_tokens_param: Literal["max_tokens", "max_completion_tokens"] = "max_tokens"  # for models that reject max_tokens
     temperature: float | None = 0.0
     top_p: float | None = None
     seed: int | None = None
-    detail: str | None = None            # "low" | "high" | "auto"; None: the server's default
-    longest_side: int = 768              # images are downscaled to this longest side (never upscaled)
-    jpeg_quality: int = 90
-    concurrency: int = 8
-    rpm: float | None = None             # requests per minute (client side)
-    tpm: float | None = None             # tokens per minute (prompt + completion, client side)
-    rate_window_s: float = 60.0          # the window of rpm / tpm (tests shrink it)
-    timeout: float = 60.0                # seconds per request, end to end
-    max_retries: int = 6                 # retries after the first attempt
-    backoff_base: float = 1.0            # first backoff (s); doubles per retry, jittered to [50%, 100%]
-    backoff_max: float = 60.0
-    max_retry_after: float = 300.0       # a longer Retry-After fails the image instead of waiting
+    detail: Literal["low", "high", "auto"] | None = None   # None: the server's default
+    longest_side: int = Field(768, ge=1)  # images are downscaled to this longest side (never upscaled)
+    jpeg_quality: int = Field(90, ge=1, le=100)
+    concurrency: int = Field(8, ge=1)
+    rpm: float | None = Field(None, gt=0)   # requests per minute (client side)
+    tpm: float | None = Field(None, gt=0)   # tokens per minute (prompt + completion, client side)
+    rate_window_s: float = Field(60.0, gt=0)  # the window of rpm / tpm (tests shrink it)
+    timeout: float = Field(60.0, gt=0)   # seconds per request, end to end
+    max_retries: int = Field(6, ge=0)    # retries after the first attempt
+    backoff_base: float = Field(1.0, ge=0)  # first backoff (s); doubles per retry, jittered to [50%, 100%]
+    backoff_max: float = Field(60.0, ge=0)
+    max_retry_after: float = Field(300.0, ge=0)  # a longer Retry-After fails the image instead of waiting
+    max_connect_failures: int = Field(5, ge=1)  # attempts in a row that cannot connect, none answered yet: stop
     tag: str | None = None               # free text added to the id (e.g. to tell two servers apart)
 
-    def __post_init__(self) -> None:
-        from ..errors import DataError
+    @field_validator("api_key_env")
+    @classmethod
+    def _a_name_not_a_key(cls, value: str) -> str:
+        if "://" in value or len(value) > 64 or value.startswith("sk-"):
+            raise ValueError("api_key_env is the NAME of an environment variable, not a key")
+        return value
 
-        if not self.model:
-            raise DataError("openai captioner: empty model name (use openai:<model>)")
-        for name in ("max_tokens", "longest_side", "concurrency"):
-            if getattr(self, name) < 1:
-                raise DataError(f"openai captioner option {name}: must be >= 1, got {getattr(self, name)}")
-        if not 1 <= self.jpeg_quality <= 100:
-            raise DataError(f"openai captioner option jpeg_quality: must be in 1..100, got {self.jpeg_quality}")
-        for name in ("rpm", "tpm"):
-            value = getattr(self, name)
-            if value is not None and value <= 0:
-                raise DataError(f"openai captioner option {name}: must be > 0 (or unset), got {value}")
-        if self.timeout <= 0 or self.max_retries < 0:
-            raise DataError("openai captioner: timeout must be > 0 and max_retries >= 0")
-        if self.max_tokens_param not in ("max_tokens", "max_completion_tokens"):
-            raise DataError("openai captioner option max_tokens_param: max_tokens | max_completion_tokens")
-        if self.detail not in (None, "low", "high", "auto"):
-            raise DataError(f"openai captioner option detail: low | high | auto, got {self.detail!r}")
-        if "://" in self.api_key_env or len(self.api_key_env) > 64 or self.api_key_env.startswith("sk-"):
-            raise DataError("openai captioner option api_key_env is the NAME of an environment variable, not a key")
+
+class OpenAIOptions(OpenAIConfig):
+    """Everything ``openai:<model>`` accepts: the config plus the prompt and a ``device`` it ignores."""
+
+    prompt: str | None = None
+    device: str | None = None
 
 
 def image_data_url(path: Path, longest_side: int = 768, quality: int = 90) -> tuple[str, tuple[int, int]]:
@@ -120,9 +113,10 @@ class MalformedResponse(Exception):
 
 
 class _Retryable(Exception):
-    def __init__(self, reason: str, retry_after: float | None = None, pause_all: bool = False) -> None:
+    def __init__(self, reason: str, retry_after: float | None = None, pause_all: bool = False,
+                 connect: bool = False) -> None:
         super().__init__(reason)
-        self.reason, self.retry_after, self.pause_all = reason, retry_after, pause_all
+        self.reason, self.retry_after, self.pause_all, self.connect = reason, retry_after, pause_all, connect
 
 
 class _Fatal(Exception):
@@ -139,6 +133,8 @@ class _LoopState:
     rpm: WindowLimiter | None
     tpm: WindowLimiter | None
     pause_until: float = 0.0
+    answered: bool = False       # the server has answered (anything) in this run
+    connect_failures: int = 0    # attempts in a row that could not connect
 
 
 @dataclass
@@ -268,6 +264,7 @@ class OpenAICaptioner(Captioner):
                 except _Retryable as exc:
                     retry = exc
                     self._count(exc.reason)
+                    self._check_reachable(state, exc)
             if attempt >= c.max_retries:
                 return CaptionOutcome(job.key, error=f"{retry.reason} (gave up after {attempt + 1} attempts)",
                                       extra={"attempts": attempt + 1})
@@ -281,6 +278,17 @@ class OpenAICaptioner(Captioner):
             self.usage.retries += 1
             log.debug("retrying %s in %.2fs after %s", job.image_id, delay, retry.reason)
             await asyncio.sleep(delay)
+
+    def _check_reachable(self, state: _LoopState, exc: _Retryable) -> None:
+        """Stop the run when nothing answers at ``base_url``: ``max_connect_failures`` attempts in a
+        row failed to connect before any answer (a wrong URL or a server that is down)."""
+        if not exc.connect:
+            return
+        state.connect_failures += 1
+        if not state.answered and state.connect_failures >= self.config.max_connect_failures:
+            url = self.config.base_url or "https://api.openai.com/v1"
+            raise CaptionAbort(f"openai captioner: cannot connect to {url} ({exc.reason}; {state.connect_failures} "
+                               f"attempts in a row, none answered): is the server running? check --base-url")
 
     def _count(self, reason: str) -> None:
         kind = reason.split(":")[0]
@@ -304,13 +312,16 @@ class OpenAICaptioner(Captioner):
         except (asyncio.TimeoutError, openai.APITimeoutError):
             raise _Retryable(f"timeout: no answer within {self.config.timeout:g}s") from None
         except openai.APIConnectionError as exc:
-            raise _Retryable(f"connection error: {exc}") from None
+            cause = f" ({exc.__cause__})" if exc.__cause__ and str(exc.__cause__) else ""
+            raise _Retryable(f"connection error: {exc}{cause}", connect=True) from None
         except openai.APIStatusError as exc:
+            state.answered, state.connect_failures = True, 0
             raise self._classify(exc) from None
         except openai.APIResponseValidationError as exc:
             raise _Retryable(f"malformed response: {exc}") from None
         except (ValueError, TypeError, KeyError) as exc:  # e.g. a body that is not JSON
             raise _Retryable(f"malformed response: {type(exc).__name__}: {exc}") from None
+        state.answered, state.connect_failures = True, 0
         return self._parse(job, response)
 
     def _classify(self, exc) -> Exception:
@@ -386,16 +397,16 @@ def _fmt(value: Any) -> str:
     return str(value)
 
 
-@CAPTIONERS.register("openai", "OpenAI-compatible chat completions (GPT-4o, vLLM, Ollama, ...): openai:<model>")
+@CAPTIONERS.register("openai", "OpenAI-compatible chat completions (GPT-4o, vLLM, Ollama, ...): openai:<model>",
+                     options=OpenAIOptions, argument="model")
 def openai_captioner(model: str | None = None, prompt: str | None = None, device: str | None = None,
                      **options: Any) -> OpenAICaptioner:
     """``device`` is accepted and ignored (the server owns the hardware), so pipelines can pass it to any captioner."""
     if model:
         options["model"] = model
-    config = config_from_options(OpenAIConfig, "openai captioner", options)
-    return OpenAICaptioner(config, prompt)
+    return OpenAICaptioner(validate_options(OpenAIConfig, options, "captioner 'openai'"), prompt)
 
 
 def config_summary(captioner: OpenAICaptioner) -> dict[str, Any]:
     """The captioner's settings for logs and reports (no secret is in them)."""
-    return asdict(captioner.config) | {"id": captioner.id}
+    return captioner.config.model_dump() | {"id": captioner.id}

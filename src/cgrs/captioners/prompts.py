@@ -6,6 +6,8 @@ from __future__ import annotations
 import hashlib
 from pathlib import Path
 
+from ..io import read_text
+
 PAPER_PROMPT = (
     "Describe this aerial image for text-based retrieval. First describe the building in the center of "
     "the image: its shape, size, color and roof. Then describe the surrounding buildings and their "
@@ -22,16 +24,14 @@ def prompt_hash(prompt: str) -> str:
 
 
 def resolve_prompt(prompt: str | None) -> str:
-    """``None`` -> the paper's prompt; ``@path`` or an existing file path -> the file's text; else the string."""
+    """``None`` -> the paper's prompt; ``@path`` or a ``.txt``/``.md`` path -> the file's text; else the string.
+
+    A missing or unreadable prompt file raises ``DataError`` naming it. ``resolve_prompt("@prompt.txt")``.
+    """
     if prompt is None:
         return PAPER_PROMPT
     candidate = prompt[1:] if prompt.startswith("@") else prompt
     path = Path(candidate)
     if prompt.startswith("@") or (len(candidate) < 4096 and "\n" not in candidate and path.suffix in {".txt", ".md"}):
-        try:
-            return path.read_text(encoding="utf-8").strip()
-        except FileNotFoundError as exc:
-            from ..errors import DataError
-
-            raise DataError(f"prompt file not found: {path}") from exc
+        return read_text(path, "prompt file").strip()
     return prompt

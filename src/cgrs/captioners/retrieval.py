@@ -9,7 +9,11 @@ ones that agree most with the others, weighted by how close their image is, and 
 split (captions, ``lite`` embeddings and content hashes; not the images), in ``cgrs/assets/reference``.
 
 An image never receives its own captions: reference images whose content hash equals the image's
-are left out, so captioning a training image gives the captions of *other* images.
+are left out, so captioning a training image gives the captions of *other* images. ``exclude`` (a
+set of content hashes) takes more reference images out for every image captioned: cross-validation
+on the reference split (``cgrs calibrate``) holds a fold out this way, so no held-out image gets the
+captions of another held-out image. The exclusion is named in the captioner id (``-excl<n>-<hash>``),
+so those captions never mix with normal ones in the caption store.
 
 Inside a pipeline whose stage-1 encoder is the same ``lite`` model (the default), the gallery
 embeddings already in the embedding store are reused: the images are not decoded or encoded again.
@@ -22,15 +26,17 @@ from __future__ import annotations
 
 import hashlib
 import json
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
+from typing import Literal, Sequence
 
 import numpy as np
+from pydantic import Field
 
 from ..data.images import load_image
 from ..encoders.base import l2_normalize
 from ..errors import CgrsError, ModelLoadError
+from ..registry import Options
 from .base import CAPTIONERS, Captioner, CaptionJob, CaptionOutcome, EmbeddingLookup
 from .prompts import PAPER_PROMPT
 
@@ -38,14 +44,13 @@ DEFAULT_REFERENCE_DIR = Path(__file__).resolve().parent.parent / "assets" / "ref
 REFERENCE_FILES = ("reference.json", "keys.txt", "captions.json", "image_emb.npy", "caption_emb.npy", "caption_lite.npy")
 
 
-@dataclass
-class RetrievalSettings:
+class RetrievalSettings(Options):
     """Caption-transfer settings; every field is part of the captioner id."""
 
-    k: int = 10                 # nearest reference images (0: all)
-    lines: int = 3              # captions returned, joined by "\n"
-    rule: str = "consensus"     # consensus | vote | cross
-    neighbour_temperature: float = 0.05   # weight of a neighbour = exp(sim / T), relative to the nearest
+    k: int = Field(10, ge=0)    # nearest reference images (0: all)
+    lines: int = Field(3, ge=1)  # captions returned, joined by "\n"
+    rule: Literal["consensus", "vote", "cross"] = "consensus"
+    neighbour_temperature: float = Field(0.05, gt=0)   # weight of a neighbour = exp(sim / T), relative to the nearest
     cross_weight: float = 0.5   # weight of the lite image-text cosine in the consensus score
 
     def tag(self) -> str:
@@ -153,7 +158,7 @@ def make_reference(keys: Sequence[str], captions: Sequence[Sequence[str]], image
 
 def build_reference(split, encoder, folder: Path | None, source: str, sentence_encoder=None,
                     settings: RetrievalSettings | None = None) -> dict:
-    """Rebuild a reference set from a training split's cached features (``cgrs.training.lite.SplitData``).
+    """Rebuild a reference set from a training split's cached features (``cgrs.encoders.lite_features.SplitData``).
 
     The image embeddings are the ``encoder``'s (a ``LiteEncoder``) averaged over its own views, so the
     set always lives in the space the captioner embeds new images in. Written to ``folder`` (if given).
@@ -165,7 +170,7 @@ def build_reference(split, encoder, folder: Path | None, source: str, sentence_e
     image_emb = encoder.embed_image_features(split.with_views(encoder.config.views).image_feats)
     meta = {"source": source, "encoder": encoder.id, "encoder_folder": _folder_ref(encoder.folder),
             "sentence_encoder": sentence_encoder.id, "space": "lite image embeddings",
-            "settings": asdict(settings or RetrievalSettings())}
+            "settings": (settings or RetrievalSettings()).model_dump()}
     ref = make_reference(split.keys, split.captions, image_emb, sentence_encoder.encode, encoder.encode_texts, meta)
     if folder is not None:
         ref.save(folder)
@@ -175,12 +180,17 @@ def build_reference(split, encoder, folder: Path | None, source: str, sentence_e
 def build_reference_from_data(data: str | Path, split: str, encoder, folder: Path, cache_dir: str | Path,
                               settings: RetrievalSettings | None = None) -> dict:
     """Rebuild a reference set from a captions JSONL split (backbone features through the on-disk cache)."""
-    from ..training.lite import FeatureCache, load_split
+    from ..encoders.lite_features import FeatureCache, load_split
 
     cfg = encoder.config
     train = load_split(Path(data), split, FeatureCache(cache_dir), list(cfg.views), None, device=encoder.device,
                        image_size=cfg.image_size, image_parts=cfg.image_parts)
     return build_reference(train, encoder, folder, source=f"{Path(data).name}:{split}", settings=settings)
+
+
+def exclusion_digest(keys) -> str:
+    """12 hex digits naming a set of excluded content hashes (order does not matter)."""
+    return hashlib.sha256("\n".join(sorted(keys)).encode()).hexdigest()[:12]
 
 
 def _weights_hash(encoder_id: str) -> str:
@@ -255,7 +265,7 @@ class RetrievalCaptioner(Captioner):
     batch_size = 32
 
     def __init__(self, reference: str | Path | None = None, settings: RetrievalSettings | None = None,
-                 encoder=None, device: str | None = None) -> None:
+                 encoder=None, device: str | None = None, exclude: Sequence[str] | None = None) -> None:
         from ..encoders.lite import DEFAULT_LITE_DIR, LiteEncoder
 
         self.reference = ReferenceSet.load(reference or DEFAULT_REFERENCE_DIR)
@@ -272,8 +282,14 @@ class RetrievalCaptioner(Captioner):
                                  "(cgrs.captioners.retrieval.build_reference_from_data or `cgrs train`)")
         self.encoder = encoder
         self.prompt = PAPER_PROMPT  # unused: kept so store keys look the same for every captioner
-        self._row_of_key = {k: i for i, k in enumerate(self.reference.keys)}
+        self._rows_of_key: dict[str, set[int]] = {}   # a key may hold several rows (identical images)
+        for i, k in enumerate(self.reference.keys):
+            self._rows_of_key.setdefault(k, set()).add(i)
         self.id = f"retrieval:{self.settings.tag()}@ref-{self.reference.digest[:12]}"
+        self.exclude = frozenset(exclude or ())
+        self._excluded_rows = {i for k in self.exclude for i in self._rows_of_key.get(k, ())}
+        if self.exclude:
+            self.id += f"-excl{len(self.exclude)}-{exclusion_digest(self.exclude)}"
         self._lookup: EmbeddingLookup | None = None
 
     def use_embedding_lookup(self, lookup: EmbeddingLookup) -> None:
@@ -282,7 +298,7 @@ class RetrievalCaptioner(Captioner):
 
     def caption_embeddings(self, embeddings: np.ndarray, keys: Sequence[str]) -> list[str]:
         """Captions for images given their lite embeddings and content hashes."""
-        exclude = [{self._row_of_key[k]} if k in self._row_of_key else set() for k in keys]
+        exclude = [self._excluded_rows | self._rows_of_key.get(k, set()) for k in keys]
         chosen = transfer_captions(np.asarray(embeddings, dtype=np.float32), self.reference, self.settings, exclude)
         return ["\n".join(self.reference.captions[c] for c in row) for row in chosen]
 
@@ -310,8 +326,21 @@ class RetrievalCaptioner(Captioner):
         return [outcomes[j] for j in range(len(jobs))]
 
 
+class RetrievalOptions(RetrievalSettings):
+    """Options of ``retrieval``: the settings (default: the reference set's own when none is given), the
+    device of the lite encoder, and ``exclude``, content hashes of reference images never used."""
+
+    device: str | None = None
+    exclude: list[str] | None = None
+    prompt: str | None = None   # accepted and unused: caption transfer takes no instruction
+
+
 @CAPTIONERS.register("retrieval", "embedded default: caption transfer from the shipped train split "
-                                  "(nearest neighbours + consensus; not a VLM); retrieval:<reference folder>")
-def retrieval_captioner(reference: str | None = None, device: str | None = None, **settings) -> RetrievalCaptioner:
-    """Caption transfer from a reference set (nearest neighbours + consensus); not a VLM."""
-    return RetrievalCaptioner(reference or None, RetrievalSettings(**settings) if settings else None, device=device)
+                                  "(nearest neighbours + consensus; not a VLM); retrieval:<reference folder>",
+                     options=RetrievalOptions, argument="reference folder")
+def retrieval_captioner(reference: str | None = None, device: str | None = None, exclude: Sequence[str] | None = None,
+                        prompt: str | None = None, **settings) -> RetrievalCaptioner:
+    """Caption transfer from a reference set (nearest neighbours + consensus); not a VLM. ``exclude``:
+    content hashes of reference images never used (a held-out fold)."""
+    return RetrievalCaptioner(reference or None, RetrievalSettings(**settings) if settings else None, device=device,
+                              exclude=exclude)

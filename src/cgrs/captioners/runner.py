@@ -5,6 +5,9 @@ from __future__ import annotations
 
 import asyncio
 import json
+import re
+import time
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Iterable, Sequence
@@ -53,14 +56,40 @@ def pending_jobs(captioner: Captioner, jobs: Sequence[CaptionJob], store: Captio
     return [j for j in jobs if j.key in missing]
 
 
+_ATTEMPTS = re.compile(r"\s*\((gave up after \d+ attempts|not retried)\)\s*$")
+
+
+def failure_kind(reason: str) -> str:
+    """A failure reason without its attempt count, so equal causes compare equal."""
+    return _ATTEMPTS.sub("", reason or "unknown error").strip()
+
+
+def failure_summary(report, top: int = 3) -> str | None:
+    """One line saying how many images a run (``CaptionRunReport`` or a batch report) left failed
+    and why (the commonest reasons), or None if none failed."""
+    if not report.failed:
+        return None
+    counts = Counter(failure_kind(reason) for _, reason in report.failures)
+    reasons = "; ".join(f"{n} x {reason[:160]}" for reason, n in counts.most_common(top))
+    more = f"; {len(counts) - top} other reasons" if len(counts) > top else ""
+    attempted = getattr(report, "requested", 0) - getattr(report, "cached", 0)
+    of = f" of {attempted}" if attempted >= report.failed else ""
+    return (f"{report.failed}{of} images failed ({reasons}{more}); rerun the same command to retry them "
+            f"(`cgrs captions export FILE --failures` lists them)")
+
+
 def run_captioner(captioner: Captioner, images: Iterable[GalleryImage], store: CaptionStore,
-                  progress: Progress | None = None) -> CaptionRunReport:
-    """Caption what the store lacks; returns counts and token usage of this run."""
+                  progress: Progress | None = None, max_same_failures: int | None = 10) -> CaptionRunReport:
+    """Caption what the store lacks; returns counts and token usage of this run, and writes a row
+    to the store's run ledger. ``max_same_failures`` images failing in a row for the same reason
+    stop the run with that reason (``CaptionAbort``: a broken setup, not bad images); what was
+    committed stays. Example: ``run_captioner(CAPTIONERS.create("retrieval"), images, store).captioned``."""
     jobs = jobs_for(images)
     todo = pending_jobs(captioner, jobs, store)
     report = CaptionRunReport(requested=len(jobs), cached=len(jobs) - len(todo))
     store.remember_prompt(captioner.prompt_hash, captioner.prompt)
     by_key = {j.key: j for j in todo}
+    streak: list = [None, 0]  # (reason, images in a row that failed with it)
 
     def commit(outcome: CaptionOutcome) -> None:
         job = by_key.get(outcome.key)
@@ -74,23 +103,41 @@ def run_captioner(captioner: Captioner, images: Iterable[GalleryImage], store: C
         report.completion_tokens += outcome.completion_tokens or 0
         if progress:
             progress(1)
+        kind = None if outcome.ok else failure_kind(outcome.error or "")
+        streak[:] = [kind, streak[1] + 1 if kind is not None and kind == streak[0] else int(kind is not None)]
+        if max_same_failures and streak[1] >= max_same_failures:
+            raise CaptionAbort(f"{streak[1]} images in a row failed with the same reason, so the run stopped: "
+                               f"{kind[:300]} ({report.captioned} captions made this run are kept; fix the cause and rerun)")
 
     if not todo:
         return report
-    if captioner.is_async:
-        asyncio.run(_run_async(captioner, todo, commit))
-    else:
-        for start in range(0, len(todo), max(1, captioner.batch_size)):
-            batch = todo[start:start + captioner.batch_size]
-            try:
-                outcomes = captioner.caption_batch(batch)
-            except CaptionAbort:
-                raise
-            except Exception as exc:  # a failed batch is recorded per image, the run goes on
-                outcomes = [CaptionOutcome(j.key, error=f"{type(exc).__name__}: {exc}") for j in batch]
-            for outcome in outcomes:
-                commit(outcome)
+    started = time.time()
+    try:
+        if captioner.is_async:
+            asyncio.run(_run_async(captioner, todo, commit))
+        else:
+            for start in range(0, len(todo), max(1, captioner.batch_size)):
+                batch = todo[start:start + captioner.batch_size]
+                try:
+                    outcomes = captioner.caption_batch(batch)
+                except CaptionAbort:
+                    raise
+                except Exception as exc:  # a failed batch is recorded per image, the run goes on
+                    outcomes = [CaptionOutcome(j.key, error=f"{type(exc).__name__}: {exc}") for j in batch]
+                for outcome in outcomes:
+                    commit(outcome)
+    except CaptionAbort as exc:
+        _ledger(store, captioner, report, started, note=f"stopped: {exc}"[:500])
+        raise
+    _ledger(store, captioner, report, started)
     return report
+
+
+def _ledger(store: CaptionStore, captioner: Captioner, report: CaptionRunReport, started: float,
+            note: str | None = None) -> None:
+    store.record_run("live", captioner.id, captioner.prompt_hash, started, requested=report.requested - report.cached,
+                     captioned=report.captioned, failed=report.failed, prompt_tokens=report.prompt_tokens,
+                     completion_tokens=report.completion_tokens, note=note)
 
 
 async def _run_async(captioner: Captioner, jobs: list[CaptionJob], commit: Callable[[CaptionOutcome], None]) -> None:
@@ -119,27 +166,37 @@ async def _run_async(captioner: Captioner, jobs: list[CaptionJob], commit: Calla
         for task in tasks:
             task.cancel()
         await asyncio.gather(*tasks, return_exceptions=True)
-        aclose = getattr(captioner, "aclose", None)  # e.g. an HTTP client bound to this loop
-        if aclose is not None:
-            await aclose()
+        await captioner.aclose()  # e.g. an HTTP client bound to this loop
 
 
 # -- prices, costs and dry runs ---------------------------------------------------------------
 
+BATCH_DISCOUNT = 0.5  # the OpenAI Batch API bills half the live rate unless the table says otherwise
+
+
 @dataclass(frozen=True)
 class Price:
-    """US dollars per million tokens."""
+    """US dollars per million tokens, live; batch rates default to ``BATCH_DISCOUNT`` of them."""
 
     input_per_mtok: float
     output_per_mtok: float
+    batch_input_per_mtok: float | None = None
+    batch_output_per_mtok: float | None = None
 
     def cost(self, prompt_tokens: int, completion_tokens: int) -> float:
         return (prompt_tokens * self.input_per_mtok + completion_tokens * self.output_per_mtok) / 1e6
 
+    def batch_cost(self, prompt_tokens: int, completion_tokens: int) -> float:
+        """The price of the same tokens through the Batch API."""
+        batch_in = self.batch_input_per_mtok if self.batch_input_per_mtok is not None else self.input_per_mtok * BATCH_DISCOUNT
+        batch_out = self.batch_output_per_mtok if self.batch_output_per_mtok is not None else self.output_per_mtok * BATCH_DISCOUNT
+        return (prompt_tokens * batch_in + completion_tokens * batch_out) / 1e6
+
 
 def load_price_table(source: str | Path | dict) -> dict[str, Price]:
     """A price table from a JSON or TOML file (or a dict): ``{"gpt-4o": {"input": 2.5, "output": 10}}``,
-    dollars per million tokens. Prices change: the table is the user's, not built in."""
+    dollars per million tokens; optional ``batch_input`` / ``batch_output`` (default: half).
+    Prices change: the table is the user's, not built in."""
     where = "price table"
     if isinstance(source, dict):
         data = source
@@ -159,8 +216,9 @@ def load_price_table(source: str | Path | dict) -> dict[str, Price]:
     table: dict[str, Price] = {}
     for model, entry in data.items():
         try:
-            table[model] = Price(float(entry["input"]), float(entry["output"]))
-        except (TypeError, KeyError, ValueError):
+            batch = [float(entry[k]) if entry.get(k) is not None else None for k in ("batch_input", "batch_output")]
+            table[model] = Price(float(entry["input"]), float(entry["output"]), *batch)
+        except (TypeError, KeyError, ValueError, AttributeError):
             raise DataError(f"{where}: model {model!r} needs numeric 'input' and 'output' (dollars per 1M tokens)") from None
     return table
 
@@ -207,9 +265,9 @@ def plan_captioning(captioner: Captioner, images: Iterable[GalleryImage], store:
     failed = {f["image_key"] for f in store.failures(captioner.id)
               if f["prompt_hash"] == captioner.prompt_hash and f["image_key"] in todo_keys}
     plan = CaptionPlan(captioner.id, captioner.prompt_hash, len(jobs), len(jobs) - len(todo), len(todo), len(failed))
-    estimate = getattr(captioner, "estimate_tokens", None)
+    estimate = captioner.estimate_tokens()
     if estimate is not None:
-        prompt_tokens, completion_tokens = estimate()
+        prompt_tokens, completion_tokens = estimate
         plan.est_prompt_tokens = prompt_tokens * len(todo)
         plan.est_completion_tokens = completion_tokens * len(todo)
         if price is not None:

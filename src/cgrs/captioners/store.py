@@ -2,19 +2,28 @@
 
 Crash-safe (WAL, each caption committed as it arrives), resumable (a rerun asks only for what is
 missing), first write wins (a duplicated task never writes a second caption for the same key), and
-failures are kept with their reason until a later attempt succeeds.
+failures are kept with their reason until a later attempt succeeds. Batch API jobs
+(``openai_batch``) record their request files, batch ids and covered keys here before anything is
+sent, and every run (live, batch, import) writes a ledger row with its counts and token usage.
+
+A damaged file (truncated, overwritten) raises ``CaptionStoreError`` with one line saying how to
+recover: the store is a cache, so move it aside, or ``repair_store`` keeps every readable row.
 """
 
 from __future__ import annotations
 
+import contextlib
+import datetime
 import json
+import os
 import sqlite3
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable, Iterator
+from typing import Any, Iterable, Iterator
 
+from ..errors import CgrsError
 from .base import CaptionOutcome
 
 SCHEMA = """
@@ -30,7 +39,56 @@ CREATE TABLE IF NOT EXISTS failures (
     PRIMARY KEY (image_key, captioner_id, prompt_hash)
 );
 CREATE TABLE IF NOT EXISTS prompts (prompt_hash TEXT PRIMARY KEY, prompt TEXT NOT NULL);
+CREATE TABLE IF NOT EXISTS batch_files (
+    file_key TEXT PRIMARY KEY, sha256 TEXT NOT NULL, captioner_id TEXT NOT NULL, prompt_hash TEXT NOT NULL,
+    state TEXT NOT NULL, path TEXT, n_requests INTEGER NOT NULL, n_bytes INTEGER NOT NULL,
+    file_id TEXT, batch_id TEXT, batch_status TEXT, output_file_id TEXT, error_file_id TEXT,
+    reason TEXT, created_at REAL NOT NULL, updated_at REAL NOT NULL
+);
+CREATE TABLE IF NOT EXISTS batch_requests (
+    file_key TEXT NOT NULL, custom_id TEXT NOT NULL, image_key TEXT NOT NULL, image_id TEXT,
+    PRIMARY KEY (file_key, custom_id)
+);
+CREATE INDEX IF NOT EXISTS batch_requests_custom_id ON batch_requests (custom_id);
+CREATE TABLE IF NOT EXISTS runs (
+    run_id INTEGER PRIMARY KEY AUTOINCREMENT, kind TEXT NOT NULL, captioner_id TEXT NOT NULL,
+    prompt_hash TEXT NOT NULL, started_at REAL NOT NULL, finished_at REAL NOT NULL,
+    requested INTEGER NOT NULL, captioned INTEGER NOT NULL, failed INTEGER NOT NULL,
+    prompt_tokens INTEGER NOT NULL, completion_tokens INTEGER NOT NULL, batch_id TEXT, note TEXT
+);
 """
+
+# batch_files.state: planned (file written and recorded, not uploaded) -> uploaded (file id known)
+# -> submitted (batch id known) -> done (results committed); local: written for `vllm run-batch`;
+# abandoned: a planned file that vanished before upload (its keys are planned again).
+OPEN_BATCH_STATES = ("planned", "uploaded", "submitted")
+BATCH_FILE_COLUMNS = ("file_key", "sha256", "captioner_id", "prompt_hash", "state", "path", "n_requests", "n_bytes",
+                      "file_id", "batch_id", "batch_status", "output_file_id", "error_file_id", "reason",
+                      "created_at", "updated_at")
+RUN_COLUMNS = ("run_id", "kind", "captioner_id", "prompt_hash", "started_at", "finished_at", "requested",
+               "captioned", "failed", "prompt_tokens", "completion_tokens", "batch_id", "note")
+
+
+class CaptionStoreError(CgrsError):
+    """The caption store file cannot be used (damaged, locked, read-only); the message says what to do."""
+
+
+def _store_error(path: Path, exc: sqlite3.Error) -> CaptionStoreError | None:
+    """One actionable line for a SQLite error on ``path``; None for programming errors (re-raised)."""
+    if isinstance(exc, (sqlite3.IntegrityError, sqlite3.ProgrammingError, sqlite3.InterfaceError)):
+        return None
+    text = str(exc)
+    if "locked" in text or "busy" in text:
+        return CaptionStoreError(f"caption store {path} is locked by another process ({text}); wait for it to "
+                                 f"finish, or use another --cache-dir")
+    if "readonly" in text or "read-only" in text:
+        return CaptionStoreError(f"caption store {path} is read-only ({text}); make it writable, or use another --cache-dir")
+    if isinstance(exc, sqlite3.OperationalError) and not any(
+            word in text for word in ("malformed", "not a database", "corrupt", "disk image")):
+        return CaptionStoreError(f"caption store {path}: {text}")
+    return CaptionStoreError(
+        f"caption store {path} is damaged ({text}); it is only a cache: move it aside (mv {path} {path}.bad) "
+        f"to start afresh, or run `cgrs captions repair --store {path}` to keep what is readable")
 
 
 @dataclass(frozen=True)
@@ -52,13 +110,46 @@ class CaptionStore:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._lock = threading.Lock()
-        self._db = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None, timeout=30)
-        self._db.execute("PRAGMA journal_mode=WAL")
-        self._db.execute("PRAGMA synchronous=NORMAL")
-        self._db.executescript(SCHEMA)
+        self._db = None
+        try:
+            self._db = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None, timeout=30)
+            self._db.execute("PRAGMA journal_mode=WAL")
+            self._db.execute("PRAGMA synchronous=NORMAL")
+            self._db.executescript(SCHEMA)
+        except sqlite3.Error as exc:
+            if self._db is not None:
+                self._db.close()
+            error = _store_error(self.path, exc)
+            if error is None:
+                raise
+            raise error from None
+
+    @contextlib.contextmanager
+    def _locked(self) -> Iterator[None]:
+        """The lock, with SQLite errors turned into one actionable ``CaptionStoreError`` line."""
+        with self._lock:
+            try:
+                yield
+            except sqlite3.Error as exc:
+                error = _store_error(self.path, exc)
+                if error is None:
+                    raise
+                raise error from None
+
+    @contextlib.contextmanager
+    def _transaction(self) -> Iterator[sqlite3.Connection]:
+        """One atomic write (BEGIN IMMEDIATE ... COMMIT): all of it lands, or none of it (a kill included)."""
+        with self._locked():
+            self._db.execute("BEGIN IMMEDIATE")
+            try:
+                yield self._db
+            except BaseException:
+                self._db.execute("ROLLBACK")
+                raise
+            self._db.execute("COMMIT")
 
     def close(self) -> None:
-        with self._lock:
+        with self._locked():
             self._db.close()
 
     def __enter__(self) -> CaptionStore:
@@ -68,13 +159,13 @@ class CaptionStore:
         self.close()
 
     def remember_prompt(self, prompt_hash: str, prompt: str) -> None:
-        with self._lock:
+        with self._locked():
             self._db.execute("INSERT OR IGNORE INTO prompts VALUES (?, ?)", (prompt_hash, prompt))
 
     def put(self, captioner_id: str, prompt_hash: str, outcome: CaptionOutcome, image_id: str | None = None) -> bool:
         """Commit one outcome. Returns True when a new caption was written (False: already there, or a failure)."""
         now = time.time()
-        with self._lock:
+        with self._locked():
             if outcome.ok:
                 cursor = self._db.execute(
                     "INSERT OR IGNORE INTO captions VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
@@ -92,7 +183,7 @@ class CaptionStore:
             return False
 
     def get(self, image_key: str, captioner_id: str, prompt_hash: str) -> str | None:
-        with self._lock:
+        with self._locked():
             row = self._db.execute(
                 "SELECT caption FROM captions WHERE image_key=? AND captioner_id=? AND prompt_hash=?",
                 (image_key, captioner_id, prompt_hash),
@@ -103,7 +194,7 @@ class CaptionStore:
         """Captions for the keys that have one (chunked to stay under SQLite's variable limit)."""
         keys = list(dict.fromkeys(keys))
         found: dict[str, str] = {}
-        with self._lock:
+        with self._locked():
             for start in range(0, len(keys), 500):
                 chunk = keys[start:start + 500]
                 marks = ",".join("?" * len(chunk))
@@ -125,7 +216,7 @@ class CaptionStore:
         if captioner_id:
             query += " WHERE captioner_id=?"
             args = (captioner_id,)
-        with self._lock:
+        with self._locked():
             rows = self._db.execute(query, args).fetchall()
         names = ["image_key", "captioner_id", "prompt_hash", "reason", "image_id", "attempts", "updated_at"]
         return [dict(zip(names, row)) for row in rows]
@@ -134,7 +225,7 @@ class CaptionStore:
         return self.usage(captioner_id, prompt_hash)["captions"]
 
     def _captions_where(self, column: str, value: str) -> list[StoredCaption]:
-        with self._lock:
+        with self._locked():
             rows = self._db.execute(f"SELECT * FROM captions WHERE {column}=? ORDER BY created_at", (value,)).fetchall()
         return [StoredCaption(*row) for row in rows]
 
@@ -143,13 +234,12 @@ class CaptionStore:
         return self._captions_where("image_key", image_key)
 
     def iter_all(self) -> Iterator[StoredCaption]:
-        with self._lock:
+        with self._locked():
             rows = self._db.execute("SELECT * FROM captions ORDER BY created_at").fetchall()
-        for row in rows:
-            yield StoredCaption(*row)
+        return iter([StoredCaption(*row) for row in rows])
 
     def prompt_text(self, prompt_hash: str) -> str | None:
-        with self._lock:
+        with self._locked():
             row = self._db.execute("SELECT prompt FROM prompts WHERE prompt_hash=?", (prompt_hash,)).fetchone()
         return row[0] if row else None
 
@@ -171,13 +261,13 @@ class CaptionStore:
         if prompt_hash:
             query += " AND prompt_hash=?"
             args.append(prompt_hash)
-        with self._lock:
+        with self._locked():
             n, prompt_tokens, completion_tokens = self._db.execute(query, args).fetchone()
         return {"captions": n, "prompt_tokens": prompt_tokens, "completion_tokens": completion_tokens}
 
     def captioners(self) -> list[dict]:
         """One row per (captioner id, prompt hash) in the store: counts and token sums."""
-        with self._lock:
+        with self._locked():
             rows = self._db.execute(
                 "SELECT captioner_id, prompt_hash, COUNT(*), COALESCE(SUM(prompt_tokens), 0), "
                 "COALESCE(SUM(completion_tokens), 0) FROM captions GROUP BY captioner_id, prompt_hash ORDER BY captioner_id"
@@ -216,8 +306,303 @@ class CaptionStore:
                     out.write(json.dumps(record, ensure_ascii=False) + "\n")
         return n
 
+    # -- many outcomes at once (batch results) ---------------------------------------------------
+    def put_many(self, captioner_id: str, prompt_hash: str,
+                 outcomes: Iterable[tuple[CaptionOutcome, str | None]]) -> tuple[int, list[tuple[CaptionOutcome, str | None]]]:
+        """Commit ``(outcome, image id)`` pairs in one transaction, first write wins. A failure is not
+        recorded for a key that already has a caption (e.g. captioned live meanwhile). Returns the
+        number of new captions and the failures recorded."""
+        now, written, failed = time.time(), 0, []
+        with self._transaction() as db:
+            for outcome, image_id in outcomes:
+                if outcome.ok:
+                    cursor = db.execute("INSERT OR IGNORE INTO captions VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+                                        (outcome.key, captioner_id, prompt_hash, outcome.text, image_id,
+                                         outcome.prompt_tokens, outcome.completion_tokens, now))
+                    db.execute("DELETE FROM failures WHERE image_key=? AND captioner_id=? AND prompt_hash=?",
+                               (outcome.key, captioner_id, prompt_hash))
+                    written += cursor.rowcount == 1
+                    continue
+                if db.execute("SELECT 1 FROM captions WHERE image_key=? AND captioner_id=? AND prompt_hash=?",
+                              (outcome.key, captioner_id, prompt_hash)).fetchone():
+                    continue
+                db.execute("INSERT INTO failures VALUES (?, ?, ?, ?, ?, 1, ?) ON CONFLICT DO UPDATE SET "
+                           "reason=excluded.reason, attempts=attempts+1, updated_at=excluded.updated_at",
+                           (outcome.key, captioner_id, prompt_hash, outcome.error or "unknown error", image_id, now))
+                failed.append((outcome, image_id))
+        return written, failed
+
+    # -- batch jobs ------------------------------------------------------------------------------
+    def record_batch_file(self, row: dict[str, Any], requests: Iterable[tuple[str, str, str | None]]) -> None:
+        """Record a request file (``BATCH_FILE_COLUMNS``) and its ``(custom_id, image key, image id)``
+        requests in one transaction, before the file is sent anywhere."""
+        now = time.time()
+        values = {"created_at": now, "updated_at": now} | row
+        with self._transaction() as db:
+            db.execute(f"INSERT INTO batch_files VALUES ({', '.join('?' * len(BATCH_FILE_COLUMNS))})",
+                       tuple(values.get(c) for c in BATCH_FILE_COLUMNS))
+            db.executemany("INSERT OR IGNORE INTO batch_requests VALUES (?, ?, ?, ?)",
+                           ((row["file_key"], custom_id, key, image_id) for custom_id, key, image_id in requests))
+
+    def update_batch_file(self, file_key: str, **fields: Any) -> None:
+        """Set columns of one recorded request file (committed at once)."""
+        unknown = set(fields) - set(BATCH_FILE_COLUMNS)
+        if unknown:
+            raise ValueError(f"unknown batch_files columns {sorted(unknown)}")
+        fields["updated_at"] = time.time()
+        with self._locked():
+            self._db.execute(f"UPDATE batch_files SET {', '.join(f'{k}=?' for k in fields)} WHERE file_key=?",
+                             (*fields.values(), file_key))
+
+    def batch_files(self, captioner_id: str | None = None, prompt_hash: str | None = None,
+                    states: Iterable[str] | None = None) -> list[dict[str, Any]]:
+        """Recorded request files, oldest first, optionally of one captioner and prompt and in ``states``."""
+        query, args = f"SELECT {', '.join(BATCH_FILE_COLUMNS)} FROM batch_files WHERE 1=1", []
+        if captioner_id:
+            query, args = query + " AND captioner_id=?", [*args, captioner_id]
+        if prompt_hash:
+            query, args = query + " AND prompt_hash=?", [*args, prompt_hash]
+        if states is not None:
+            states = list(states)
+            query, args = query + f" AND state IN ({','.join('?' * len(states))})", [*args, *states]
+        with self._locked():
+            rows = self._db.execute(query + " ORDER BY created_at, file_key", args).fetchall()
+        return [dict(zip(BATCH_FILE_COLUMNS, row)) for row in rows]
+
+    def batch_requests(self, file_key: str) -> list[dict[str, Any]]:
+        """The ``custom_id``, ``image_key`` and ``image_id`` of each request of one recorded file."""
+        with self._locked():
+            rows = self._db.execute("SELECT custom_id, image_key, image_id FROM batch_requests WHERE file_key=?",
+                                    (file_key,)).fetchall()
+        return [{"custom_id": c, "image_key": k, "image_id": i} for c, k, i in rows]
+
+    def requests_by_custom_id(self, custom_ids: Iterable[str]) -> dict[str, list[dict[str, Any]]]:
+        """Every recorded request with one of ``custom_ids``, with its file's captioner id and prompt hash."""
+        ids = list(dict.fromkeys(custom_ids))
+        found: dict[str, list[dict[str, Any]]] = {}
+        with self._locked():
+            for start in range(0, len(ids), 500):
+                chunk = ids[start:start + 500]
+                rows = self._db.execute(
+                    "SELECT r.custom_id, r.image_key, r.image_id, f.captioner_id, f.prompt_hash, f.file_key, f.state "
+                    "FROM batch_requests r JOIN batch_files f ON f.file_key = r.file_key "
+                    f"WHERE r.custom_id IN ({','.join('?' * len(chunk))})", chunk).fetchall()
+                for c, k, i, cap, ph, sha, state in rows:
+                    found.setdefault(c, []).append({"image_key": k, "image_id": i, "captioner_id": cap,
+                                                    "prompt_hash": ph, "file_key": sha, "state": state})
+        return found
+
+    def covered_keys(self, captioner_id: str, prompt_hash: str, states: Iterable[str] = OPEN_BATCH_STATES) -> set[str]:
+        """Image keys in recorded request files of one captioner and prompt that are still open."""
+        states = list(states)
+        with self._locked():
+            rows = self._db.execute(
+                "SELECT r.image_key FROM batch_requests r JOIN batch_files f ON f.file_key = r.file_key "
+                f"WHERE f.captioner_id=? AND f.prompt_hash=? AND f.state IN ({','.join('?' * len(states))})",
+                (captioner_id, prompt_hash, *states)).fetchall()
+        return {row[0] for row in rows}
+
+    # -- the run ledger --------------------------------------------------------------------------
+    def record_run(self, kind: str, captioner_id: str, prompt_hash: str, started_at: float, *, requested: int = 0,
+                   captioned: int = 0, failed: int = 0, prompt_tokens: int = 0, completion_tokens: int = 0,
+                   batch_id: str | None = None, note: str | None = None, done_file: str | None = None) -> None:
+        """Append one ledger row (a live run, a finished batch, an import) with its counts and token
+        usage; ``done_file`` also marks that request file done, in the same transaction."""
+        with self._transaction() as db:
+            db.execute("INSERT INTO runs (kind, captioner_id, prompt_hash, started_at, finished_at, requested, captioned, "
+                       "failed, prompt_tokens, completion_tokens, batch_id, note) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                       (kind, captioner_id, prompt_hash, started_at, time.time(), requested, captioned, failed,
+                        prompt_tokens, completion_tokens, batch_id, note))
+            if done_file:
+                db.execute("UPDATE batch_files SET state='done', updated_at=? WHERE file_key=?", (time.time(), done_file))
+
+    def runs(self, captioner_id: str | None = None) -> list[dict[str, Any]]:
+        """The ledger, oldest first (optionally one captioner: a full id or a name such as ``openai:gpt-4o``)."""
+        with self._locked():
+            rows = self._db.execute(f"SELECT {', '.join(RUN_COLUMNS)} FROM runs ORDER BY run_id").fetchall()
+        out = [dict(zip(RUN_COLUMNS, row)) for row in rows]
+        return [r for r in out if not captioner_id or captioner_matches(r["captioner_id"], captioner_id)]
+
 
 def captioner_matches(captioner_id: str, wanted: str) -> bool:
     """``wanted`` is a full captioner id, or its name part (before ``?``): ``openai:gpt-4o``
     matches ``openai:gpt-4o?max_tokens=256&...`` for any settings."""
     return captioner_id == wanted or ("?" not in wanted and captioner_id.split("?", 1)[0] == wanted)
+
+
+# -- check and repair ------------------------------------------------------------------------------
+
+TABLES = ("captions", "failures", "prompts", "batch_files", "batch_requests", "runs")
+
+
+@dataclass
+class StoreCheck:
+    """What ``check_store`` found: readable rows per table, and the problem if there is one."""
+
+    path: Path
+    problem: str | None = None
+    rows: dict[str, int] = field(default_factory=dict)
+
+    @property
+    def ok(self) -> bool:
+        return self.problem is None
+
+    def line(self) -> str:
+        counts = ", ".join(f"{n} {table}" for table, n in self.rows.items() if table in ("captions", "failures"))
+        if self.ok:
+            return f"caption store {self.path} is intact: {counts or 'empty'}"
+        return (f"caption store {self.path} is damaged ({self.problem}); it is only a cache: move it aside "
+                f"(mv {self.path} {self.path}.bad) to start afresh, or run `cgrs captions repair --store {self.path}` "
+                f"to keep what is readable")
+
+
+def _open_readonly(path: Path) -> sqlite3.Connection:
+    return sqlite3.connect(f"file:{path}?mode=ro", uri=True, isolation_level=None)
+
+
+def check_store(path: str | Path) -> StoreCheck:
+    """Run SQLite's integrity check on a caption store and read every row of every table (opens it
+    read-only, changes nothing). Example: ``check_store(".cgrs-cache/captions.sqlite").ok``."""
+    path = Path(path)
+    if not path.is_file():
+        raise CaptionStoreError(f"caption store not found: {path} (pass --store or --cache-dir)")
+    report = StoreCheck(path)
+    try:
+        db = _open_readonly(path)
+    except sqlite3.Error as exc:
+        report.problem = str(exc)
+        return report
+    try:
+        verdict = [row[0] for row in db.execute("PRAGMA integrity_check(5)").fetchall()]
+        if verdict != ["ok"]:
+            report.problem = "; ".join(verdict).replace("\n", "; ")[:300]
+        present = {row[0] for row in db.execute("SELECT name FROM sqlite_master WHERE type='table'")}
+        for table in TABLES:
+            if table in present:
+                report.rows[table] = sum(1 for _ in db.execute(f"SELECT * FROM {table}"))
+        if "captions" not in present and report.ok:
+            report.problem = "no captions table: not a cgrs caption store"
+    except sqlite3.Error as exc:
+        report.problem = report.problem or str(exc)
+    finally:
+        db.close()
+    return report
+
+
+def _salvage(db: sqlite3.Connection, table: str) -> tuple[list[str], list[tuple]]:
+    """(columns, readable rows) of one table: rowid ranges are read and split in halves around
+    damaged pages, so every row on an intact page is kept."""
+    try:
+        columns = [row[1] for row in db.execute(f"PRAGMA table_info({table})").fetchall()]
+    except sqlite3.Error:
+        return [], []
+    if not columns:
+        return [], []
+    rows: list[tuple] = []
+    try:
+        lo, hi = db.execute(f"SELECT min(rowid), max(rowid) FROM {table}").fetchone()
+    except sqlite3.Error:
+        lo = hi = None
+    if lo is None:  # no usable rowid bounds: a plain scan keeps what comes before the first bad page
+        with contextlib.suppress(sqlite3.Error):
+            for row in db.execute(f"SELECT * FROM {table}"):
+                rows.append(row)
+        return columns, rows
+    stack = [(lo, hi)]
+    while stack:
+        a, b = stack.pop()
+        try:
+            rows.extend(db.execute(f"SELECT * FROM {table} WHERE rowid BETWEEN ? AND ?", (a, b)).fetchall())
+        except sqlite3.Error:
+            if a < b:
+                mid = (a + b) // 2
+                stack += [(mid + 1, b), (a, mid)]
+    return columns, rows
+
+
+def _padded_copy(path: Path) -> Path:
+    """A copy of the damaged file (and its WAL) to read from; a truncated file is padded with zero
+    pages up to the size its header declares, so the surviving pages are reachable again."""
+    import shutil
+
+    copy = path.with_name(path.name + ".salvage")
+    shutil.copyfile(path, copy)
+    wal = Path(f"{path}-wal")
+    if wal.exists():
+        shutil.copyfile(wal, Path(f"{copy}-wal"))
+    header = path.read_bytes()[:100]
+    if len(header) == 100 and header.startswith(b"SQLite format 3\x00"):
+        page_size = int.from_bytes(header[16:18], "big")
+        page_size = 65536 if page_size == 1 else page_size
+        pages = int.from_bytes(header[28:32], "big")
+        missing = pages * page_size - copy.stat().st_size
+        if 0 < missing < 1 << 34:
+            with open(copy, "ab") as handle:
+                handle.truncate(copy.stat().st_size + missing)
+    return copy
+
+
+@dataclass
+class RepairReport:
+    """What ``repair_store`` kept (rows per table) and where the damaged file went."""
+
+    path: Path
+    moved_to: Path
+    kept: dict[str, int] = field(default_factory=dict)
+
+    def line(self) -> str:
+        kept = ", ".join(f"{n} {table}" for table, n in self.kept.items() if n) or "nothing was readable"
+        return f"repaired caption store {self.path}: kept {kept}; the damaged file is at {self.moved_to}"
+
+
+def repair_store(path: str | Path) -> RepairReport:
+    """Copy every readable row of a damaged caption store into a fresh one at the same path; the
+    damaged file (and its -wal/-shm) is moved aside to ``<name>.damaged-<time>``. Lost captions are
+    simply made again by the next run. Example: ``repair_store(".cgrs-cache/captions.sqlite").kept``."""
+    path = Path(path)
+    if not path.is_file():
+        raise CaptionStoreError(f"caption store not found: {path} (pass --store or --cache-dir)")
+    fresh = path.with_name(path.name + ".repairing")
+    for leftover in (fresh, Path(f"{fresh}-wal"), Path(f"{fresh}-shm")):
+        leftover.unlink(missing_ok=True)
+    salvaged: dict[str, tuple[list[str], list[tuple]]] = {}
+    copy = _padded_copy(path)
+    try:
+        source = _open_readonly(copy)
+        try:
+            for table in TABLES:
+                salvaged[table] = _salvage(source, table)
+        finally:
+            source.close()
+    except sqlite3.Error:
+        pass  # not even the header is readable: start a fresh store
+    finally:
+        for side in (copy, Path(f"{copy}-wal"), Path(f"{copy}-shm")):
+            side.unlink(missing_ok=True)
+    kept: dict[str, int] = {}
+    with CaptionStore(fresh) as store, store._transaction() as db:
+        for table in TABLES:
+            columns, rows = salvaged.get(table, ([], []))
+            target = [row[1] for row in db.execute(f"PRAGMA table_info({table})").fetchall()]
+            shared = [c for c in columns if c in target]
+            if not shared or not rows:
+                kept[table] = 0
+                continue
+            index = [columns.index(c) for c in shared]
+            cursor = db.executemany(f"INSERT OR IGNORE INTO {table} ({', '.join(shared)}) VALUES "
+                                    f"({', '.join('?' * len(shared))})", ([row[i] for i in index] for row in rows))
+            kept[table] = max(cursor.rowcount, 0)
+            cursor.close()  # an open cursor would defer the close (and its WAL checkpoint)
+    stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
+    moved = path.with_name(f"{path.name}.damaged-{stamp}")
+    os.replace(path, moved)
+    for suffix in ("-wal", "-shm"):
+        side = Path(f"{path}{suffix}")
+        if side.exists():
+            os.replace(side, Path(f"{moved}{suffix}"))
+    os.replace(fresh, path)
+    for suffix in ("-wal", "-shm"):  # normally checkpointed away on close; if not, they travel with the file
+        side = Path(f"{fresh}{suffix}")
+        if side.exists():
+            os.replace(side, Path(f"{path}{suffix}"))
+    return RepairReport(path, moved, kept)

@@ -8,7 +8,7 @@ from ..errors import CgrsError
 from ..registry import import_backends
 from .app import app, captions_app
 
-import_backends(__name__, ("core", "train", "captions", "geotext", "serve", "scale"))  # each module adds its commands
+import_backends(__name__, ("core", "train", "captions", "geotext", "serve", "calibrate"))  # each module adds its commands
 
 
 def main() -> None:

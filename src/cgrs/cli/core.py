@@ -14,6 +14,16 @@ from ..pipeline import Pipeline
 from ..pipeline import evaluate as run_evaluate
 from ..pipeline import sweep_alpha as run_sweep
 from .app import app
+from .captions import (
+    BatchCancelOpt,
+    BatchMaxMbOpt,
+    BatchMaxRequestsOpt,
+    BatchOpt,
+    BatchStatusOpt,
+    BatchWriteOpt,
+    PollIntervalOpt,
+    WaitOpt,
+)
 from .common import (
     AlphaOpt,
     CacheOpt,
@@ -36,11 +46,18 @@ from .common import (
     TextEncoderOpt,
     TopKOpt,
     build_config,
+    check_output_dir,
+    check_output_file,
+    check_query_text,
+    check_range,
     console,
     load_dataset,
     out,
+    print_report,
     progress_bars,
 )
+
+MAX_SWEEP_STEPS = 1001  # alphas 0, 0.001, ..., 1: finer than any difference recall can show
 
 
 def _pipeline(config, **flags) -> Pipeline:
@@ -62,8 +79,11 @@ def index(config: ConfigOpt = None, data: DataOpt = None, split: SplitOpt = None
     from ..index import check_recall as run_check_recall
     from ..index.faiss_index import search_options
 
-    cfg = build_config(config, encoder=encoder, index=index, cache_dir=cache_dir, device=device, executor=executor,
-                       image_batch_size=batch_size)
+    check_range(nprobe, "--nprobe", low=1)
+    check_range(ef_search, "--ef-search", low=1)
+    check_range(num_gpus, "--num-gpus", low=0)
+    cfg = build_config(config, cache="write", encoder=encoder, index=index, cache_dir=cache_dir, device=device,
+                       executor=executor, image_batch_size=batch_size)
     cfg = with_options(cfg, {"ray_address": ray_address, "num_gpus": num_gpus},
                        search_options(cfg.index, nprobe, ef_search))
     pipe = Pipeline(cfg)
@@ -101,11 +121,20 @@ def caption(config: ConfigOpt = None, data: DataOpt = None, split: SplitOpt = No
             api_key_env: Annotated[Optional[str], typer.Option("--api-key-env", help="environment variable holding the API key (default OPENAI_API_KEY)")] = None,
             batch_size: Annotated[Optional[int], typer.Option("--batch-size", help="images per batch (local models)")] = None,
             max_tokens: Annotated[Optional[int], typer.Option("--max-tokens", help="caption length limit (the paper: 256)")] = None,
-            price_table: Annotated[Optional[Path], typer.Option("--price-table", help="JSON/TOML {model: {input, output}} in dollars per 1M tokens")] = None) -> None:
-    """Caption images into the caption store: the whole gallery, or the top-K candidates of the dataset's queries."""
+            price_table: Annotated[Optional[Path], typer.Option("--price-table", help="JSON/TOML {model: {input, output}} in dollars per 1M tokens")] = None,
+            batch: BatchOpt = False, batch_status: BatchStatusOpt = False, batch_cancel: BatchCancelOpt = False,
+            batch_write: BatchWriteOpt = None, wait: WaitOpt = False, poll_interval: PollIntervalOpt = 30.0,
+            batch_max_requests: BatchMaxRequestsOpt = 50_000, batch_max_mb: BatchMaxMbOpt = 200.0) -> None:
+    """Caption images into the caption store: the whole gallery, or the top-K candidates of the dataset's queries.
+    With --batch (openai captioner) through the OpenAI Batch API; a run that leaves failed images exits 1."""
     from ..captioners.options import parse_key_values
-    from ..captioners.runner import add_cost, captioner_model, load_price_table, plan_captioning, price_for
+    from ..captioners.runner import add_cost, captioner_model, failure_summary, load_price_table, plan_captioning, price_for
+    from .captions import caption_batch
 
+    for value, flag in ((concurrency, "--concurrency"), (rpm, "--rpm"), (tpm, "--tpm"), (batch_size, "--batch-size"),
+                        (max_tokens, "--max-tokens")):
+        check_range(value, flag, low=1)
+    check_range(num_gpus, "--num-gpus", low=0)
     settings = build_config(config, captioner=captioner).captioner_options
     settings.update({k: v for k, v in {"concurrency": concurrency, "rpm": rpm, "tpm": tpm, "base_url": base_url,
                                        "api_key_env": api_key_env, "batch_size": batch_size}.items() if v is not None})
@@ -115,7 +144,7 @@ def caption(config: ConfigOpt = None, data: DataOpt = None, split: SplitOpt = No
     settings.update(parse_key_values(option))
     from ..executors import with_options
 
-    pipe = Pipeline(with_options(build_config(config, captioner=captioner, prompt=prompt, encoder=encoder, top_k=top_k,
+    pipe = Pipeline(with_options(build_config(config, cache="write", captioner=captioner, prompt=prompt, encoder=encoder, top_k=top_k,
                                               cache_dir=cache_dir, device=device, executor=executor,
                                               captioner_options=settings or None),
                                  {"ray_address": ray_address, "num_gpus": num_gpus}))
@@ -126,12 +155,17 @@ def caption(config: ConfigOpt = None, data: DataOpt = None, split: SplitOpt = No
     else:
         with progress_bars() as bars:
             gallery = pipe.build_index(dataset.images, bars("embed gallery", pipe.pending_embeddings(dataset.images)))
-        texts = [q.text for q in dataset.queries]
-        candidates = pipe.coarse(gallery, pipe.encode_queries(texts), texts)
+        candidates = pipe.candidates(gallery, [q.text for q in dataset.queries], captions=False)
         images = [gallery.images[r] for r in sorted(set(candidates.rows.ravel().tolist()))]
         scope = f"the top-{pipe.config.top_k} candidates of {len(dataset.queries)} queries"
     cap = pipe.captioner
     price = price_for(captioner_model(cap), load_price_table(price_table)) if price_table else None
+    if batch or batch_status or batch_cancel or batch_write is not None:
+        caption_batch(pipe, images, scope, price, dry_run=dry_run, status_only=batch_status, cancel=batch_cancel,
+                      write_dir=batch_write, wait=wait, poll_interval=poll_interval, max_requests=batch_max_requests,
+                      max_mb=batch_max_mb)
+        pipe.close()
+        return
     plan = plan_captioning(cap, images, pipe.caption_store, price)
     out.print(f"{plan.requested} distinct images ({scope}); {plan.cached} already captioned by {cap.id}; "
               f"{plan.to_caption} to caption ({plan.failed_before} failed before)")
@@ -147,29 +181,46 @@ def caption(config: ConfigOpt = None, data: DataOpt = None, split: SplitOpt = No
     if usage:
         out.print_json(json.dumps(usage if isinstance(usage, dict) else getattr(usage, "__dict__", str(usage)), default=str))
     pipe.close()
+    if failure_summary(report):  # a run that leaves failed images says how many and why, and exits 1
+        console.print(f"error: {failure_summary(report)}", markup=False, highlight=False, soft_wrap=True)
+        raise typer.Exit(1)
 
 
 @app.command()
-def search(text: Annotated[str, typer.Argument(help="the query")], config: ConfigOpt = None, data: DataOpt = None,
+def search(texts: Annotated[list[str], typer.Argument(help="one or more queries (each a quoted text)", metavar="TEXT...")],
+           config: ConfigOpt = None, data: DataOpt = None,
            split: SplitOpt = None, queries: QueriesOpt = None, image_root: ImageRootOpt = None,
            encoder: EncoderOpt = None, index: IndexOpt = None, rescorer: RescorerOpt = None,
            captioner: CaptionerOpt = None, text_encoder: TextEncoderOpt = None, top_k: TopKOpt = None,
            alpha: AlphaOpt = None, normalization: NormOpt = None, cache_dir: CacheOpt = None, device: DeviceOpt = None,
            show: Annotated[int, typer.Option("--show", "-n", help="results to print")] = 10,
            as_json: Annotated[bool, typer.Option("--json", help="print the results as JSON")] = False) -> None:
-    """Search the gallery for one text: coarse and final scores, ranks and captions."""
-    pipe = _pipeline(config, encoder=encoder, index=index, rescorer=rescorer, captioner=captioner,
+    """Search the gallery for one or more texts: coarse and final scores, ranks and captions (a table per
+    query, or with --json one object per query: a list when several are given)."""
+    for text in texts:
+        check_query_text(text)
+    check_range(show, "--show", low=1)
+    pipe = _pipeline(config, cache="read", encoder=encoder, index=index, rescorer=rescorer, captioner=captioner,
                      text_encoder=text_encoder, top_k=top_k, alpha=alpha, normalization=normalization,
                      cache_dir=cache_dir, device=device)
     dataset = load_dataset(data, split, queries, image_root)
     with progress_bars() as bars:
         gallery = pipe.build_index(dataset.images, bars("embed gallery", pipe.pending_embeddings(dataset.images)))
-    result = pipe.search(gallery, [text])[0]
+    results = pipe.search(gallery, texts)
     if as_json:
-        out.print_json(json.dumps({"query": text, "hits": [h.as_dict() for h in result.hits[:show]],
-                                   "timings_ms": result.timings_ms}))
+        answers = [dict(result.as_dict(), hits=[h.as_dict() for h in result.hits[:show]]) for result in results]
+        out.print_json(json.dumps(answers[0] if len(answers) == 1 else answers))
+        pipe.close()
         return
-    table = Table(title=f"{text!r}  (alpha {pipe.config.alpha}, top-{pipe.config.top_k} reranked)")
+    for result in results:
+        _print_hits(result, pipe.fusion_settings().alpha, pipe.config.top_k, show)
+    pipe.close()
+
+
+def _print_hits(result, alpha: float, top_k: int, show: int) -> None:
+    """One query's hits as a table, one row per hit."""
+    text = result.query
+    table = Table(title=f"{text!r}  (alpha {alpha}, top-{top_k} reranked)")
     hits = result.hits[:show]
     widths = {"#": 3, "image": max([5, *(len(h.image_id) for h in hits)]), "coarse #": 8, "coarse": 6,
               "caption": 7, "final": 6}
@@ -183,21 +234,6 @@ def search(text: Annotated[str, typer.Argument(help="the query")], config: Confi
                       "-" if hit.caption_score is None else f"{hit.caption_score:.3f}", f"{hit.final_score:.3f}",
                       (hit.caption or "").strip().split("\n")[0])
     out.print(table)
-    pipe.close()
-
-
-def print_report(report) -> None:
-    for direction, protocols in report.results.items():
-        table = Table(title=f"{report.dataset}: {direction.replace('_', '-')}")
-        for column in ("protocol", "stage", *[f"R@{k}" for k in report.ks], "mR"):
-            table.add_column(column, justify="right")
-        for protocol, stages in protocols.items():
-            for stage, r in stages.items():
-                table.add_row(protocol, stage, *[f"{r.recalls[k]:.2f}" for k in report.ks], f"{r.mean_recall:.2f}")
-            if direction == "text_to_image" and protocol in report.ceiling:
-                c = report.ceiling[protocol]
-                table.add_row(protocol, "[dim]ceiling[/dim]", *[f"[dim]{c.get(f'R@{k}', 0):.2f}[/dim]" for k in report.ks], "")
-        out.print(table)
 
 
 def _ks(ks: str) -> tuple[int, ...]:
@@ -223,22 +259,51 @@ def evaluate(config: ConfigOpt = None, data: DataOpt = None, split: SplitOpt = N
              output_json: Annotated[Optional[Path], typer.Option("--output-json", help="write {protocol: {stage: {R@K: ..}}} (text-to-image)")] = None,
              report_json: Annotated[Optional[Path], typer.Option("--report-json", help="write the full report (both directions, ceiling, timings, config)")] = None,
              per_query: Annotated[Optional[Path], typer.Option("--per-query", help="write one JSON line per query (top results, first-hit ranks)")] = None,
-             text_to_image_only: Annotated[bool, typer.Option("--t2i-only", help="skip the image-to-text direction")] = False) -> None:
+             text_to_image_only: Annotated[bool, typer.Option("--t2i-only", help="skip the image-to-text direction")] = False,
+             report_dir: Annotated[Optional[Path], typer.Option("--report", help="write an HTML report into this folder (sample queries with thumbnails, recall curves, per-class recall, alpha sweep)")] = None,
+             corrupt: Annotated[Optional[str], typer.Option("--corrupt", help="evaluate on the clean and on corrupted gallery images: NAME[:SEVERITY],... with NAME gaussian_noise, defocus_blur, motion_blur, jpeg, low_light, fog, contrast, occlusion, downscale or all; SEVERITY 1-5 or a range such as 2-4 (bare NAME: 1-5); text-to-image, coarse and reranked recall per corruption and the mean relative drop")] = None) -> None:
     """Recall@K of the coarse, rescored and caption-reranked rankings, both directions, every protocol."""
-    pipe = _pipeline(config, encoder=encoder, index=index, rescorer=rescorer, k_itm=k_itm, captioner=captioner,
-                     prompt=prompt, text_encoder=text_encoder, top_k=top_k, alpha=alpha, normalization=normalization,
-                     caption_pooling=caption_pooling, cache_dir=cache_dir, device=device)
+    _ks(ks)
+    corruptions = None
+    if corrupt is not None:   # checked before any work
+        from ..data.corrupt import parse_corruptions
+
+        corruptions = parse_corruptions(corrupt)
+        if per_query or report_dir:
+            raise typer.BadParameter("--per-query and --report do not combine with --corrupt")
+    for path, flag in ((output_json, "--output-json"), (report_json, "--report-json"), (per_query, "--per-query")):
+        check_output_file(path, flag)
+    pipe = _pipeline(config, cache="write" if corruptions else "read", encoder=encoder, index=index, rescorer=rescorer,
+                     k_itm=k_itm, captioner=captioner, prompt=prompt, text_encoder=text_encoder, top_k=top_k,
+                     alpha=alpha, normalization=normalization, caption_pooling=caption_pooling, cache_dir=cache_dir,
+                     device=device)
     dataset = load_dataset(data, split, image_root=image_root, off_by_one=off_by_one)
+    if corruptions:
+        from ..pipeline.robustness import evaluate_corruptions
+
+        with progress_bars() as bars:
+            robust = evaluate_corruptions(pipe, dataset, corruptions, _ks(ks), bars)
+        out.print(robust.markdown(), markup=False)
+        for path in (output_json, report_json):
+            if path:
+                path.write_text(json.dumps(robust.to_json(), indent=2) + "\n")
+        pipe.close()
+        return
     directions = ("text_to_image",) if text_to_image_only else ("text_to_image", "image_to_text")
     with progress_bars() as bars:
         report = run_evaluate(pipe, dataset, _ks(ks), bars, per_query, directions)
     print_report(report)
-    out.print(f"fusion: alpha {pipe.config.alpha}, top-{pipe.config.top_k}, coarse normalisation "
-              f"{pipe.config.resolved_normalization()!r}; captioner {pipe.captioner.id}")
+    out.print(f"fusion: alpha {report.fusion['alpha']} ({report.fusion['source']}), top-{pipe.config.top_k}, "
+              f"coarse normalisation {report.fusion['normalization']!r}; captioner {pipe.captioner.id}")
     if output_json:
         output_json.write_text(json.dumps(report.summary(), indent=2) + "\n")
     if report_json:
         report_json.write_text(json.dumps(report.to_json(), indent=2) + "\n")
+    if report_dir:
+        from ..report import write_evaluation_report
+
+        with progress_bars() as bars:
+            out.print(f"report: {write_evaluation_report(pipe, dataset, report_dir, _ks(ks), bars)}")
     pipe.close()
 
 
@@ -251,7 +316,10 @@ def sweep_alpha(config: ConfigOpt = None, data: DataOpt = None, split: SplitOpt 
                 steps: Annotated[int, typer.Option("--steps", help="alphas from 0 to 1 inclusive")] = 21,
                 output: Annotated[Path, typer.Option("--output", "-o", help="folder for alpha_sweep.png and alpha_sweep.md")] = Path("alpha-sweep")) -> None:
     """Recall of the reranked ranking over alpha in [0, 1] on one split: a table and a plot."""
-    pipe = _pipeline(config, encoder=encoder, rescorer=rescorer, captioner=captioner, text_encoder=text_encoder,
+    _ks(ks)
+    check_range(steps, "--steps", low=2, high=MAX_SWEEP_STEPS)
+    check_output_dir(output, "--output")
+    pipe = _pipeline(config, cache="read", encoder=encoder, rescorer=rescorer, captioner=captioner, text_encoder=text_encoder,
                      top_k=top_k, normalization=normalization, caption_pooling=caption_pooling,
                      cache_dir=cache_dir, device=device)
     dataset = load_dataset(data, split, image_root=image_root)
@@ -273,4 +341,6 @@ def demo(cache_dir: CacheOpt = None, device: DeviceOpt = None,
     """The embedded default on the shipped demo gallery (UCM-Captions val): coarse vs reranked, a report and a plot."""
     from .demo import run_demo
 
-    run_demo(Pipeline(build_config(None, cache_dir=cache_dir, device=device)), output, query)
+    check_query_text(query, "--query")
+    check_output_dir(output, "--output")
+    run_demo(Pipeline(build_config(None, cache="read", cache_dir=cache_dir, device=device)), output, query)

@@ -8,14 +8,13 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Annotated, Optional
 
-import numpy as np
 import typer
 
 from ..data import read_image_folder
 from ..data.readers import read_queries_file
 from ..errors import DataError
 from ..pipeline import Pipeline
-from ..submit import TOP_K, make_submission, validate_submission
+from ..submit import TOP_K, check_submission_inputs, make_submission, validate_submission
 from .app import app
 from .common import (
     AlphaOpt,
@@ -32,6 +31,7 @@ from .common import (
     TextEncoderOpt,
     TopKOpt,
     build_config,
+    check_output_dir,
     out,
     progress_bars,
 )
@@ -53,14 +53,11 @@ def rank_queries(pipe: Pipeline, data: Path, queries: Path, stage: str = "final"
     progress = bars("embed gallery", pipe.pending_embeddings(dataset.images)) if bars else None
     gallery = pipe.build_index(dataset.images, progress)
     texts = [q.text for q in dataset.queries]
-    vectors = pipe.encode_queries(texts)
     k = max(pipe.config.top_k, depth)
-    candidates = pipe.coarse(gallery, vectors, texts, k=k)
-    rows = candidates.rows
     if stage == "final":
-        needed = [gallery.images[r] for r in np.unique(rows)]
-        pipe.caption(needed, bars("caption", len(needed)) if bars else None)
-        rows, _, _ = pipe.rerank(pipe.text_encoder.encode(texts), gallery, candidates)
+        rows = pipe.rank(gallery, texts, k).rows
+    else:
+        rows = pipe.candidates(gallery, texts, k, captions=False).rows
     ranked = [[names[r] for r in row.tolist()] for row in rows]
     return [q.query_id for q in dataset.queries], ranked, names
 
@@ -75,7 +72,11 @@ def submit(data: Annotated[Path, typer.Option("--data", "-d", help="Track 4 imag
            alpha: AlphaOpt = None, normalization: NormOpt = None, cache_dir: CacheOpt = None,
            device: DeviceOpt = None) -> None:
     """Rank the gallery for every query and write the validated submission.txt and submission.zip."""
-    pipe = Pipeline(build_config(config, encoder=encoder, index=index, rescorer=rescorer, k_itm=k_itm,
+    check_output_dir(output, "--output")
+    listed = read_image_folder(data, queries)  # names and query ids checked before any model loads
+    check_submission_inputs([q.query_id for q in listed.queries], [Path(i.image_id).name for i in listed.images],
+                            TOP_K, queries, data)
+    pipe = Pipeline(build_config(config, cache="read", encoder=encoder, index=index, rescorer=rescorer, k_itm=k_itm,
                                  captioner=captioner, prompt=prompt, text_encoder=text_encoder, top_k=top_k,
                                  alpha=alpha, normalization=normalization, cache_dir=cache_dir, device=device))
     if stage == "final" and pipe.config.top_k < TOP_K:

@@ -7,6 +7,7 @@ from typing import Annotated
 
 import typer
 
+from ..errors import DataError
 from ..pipeline import Pipeline
 from .app import app
 from .common import (
@@ -29,10 +30,13 @@ from .common import (
     TextEncoderOpt,
     TopKOpt,
     build_config,
+    check_range,
     console,
     load_dataset,
     progress_bars,
 )
+
+LOG_LEVELS = ("critical", "error", "warning", "info", "debug", "trace")  # uvicorn's
 
 
 @app.command()
@@ -53,8 +57,14 @@ def serve(config: ConfigOpt = None, data: DataOpt = None, split: SplitOpt = None
 
     from ..server import ServiceLimits, create_app
 
+    check_range(port, "--port", low=1, high=65535)
+    check_range(max_k, "--max-k", low=1)
+    check_range(max_query_chars, "--max-query-chars", low=1)
+    log_level = log_level.lower()
+    if log_level not in LOG_LEVELS:
+        raise DataError(f"--log-level {log_level!r}: use one of {', '.join(LOG_LEVELS)}")
     started = time.perf_counter()
-    pipe = Pipeline(build_config(config, encoder=encoder, index=index, rescorer=rescorer, k_itm=k_itm,
+    pipe = Pipeline(build_config(config, cache="read", encoder=encoder, index=index, rescorer=rescorer, k_itm=k_itm,
                                  captioner=captioner, prompt=prompt, text_encoder=text_encoder, top_k=top_k,
                                  alpha=alpha, normalization=normalization, caption_pooling=caption_pooling,
                                  cache_dir=cache_dir, device=device))

@@ -6,6 +6,7 @@ from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
 
+from ..errors import DataError
 from .images import content_hash
 
 
@@ -42,10 +43,12 @@ class Dataset:
     def __post_init__(self) -> None:
         ids = [image.image_id for image in self.images]
         if len(set(ids)) != len(ids):
-            raise ValueError(f"dataset {self.name!r}: duplicate image ids in the gallery")
+            seen: set[str] = set()
+            repeated = next(i for i in ids if i in seen or seen.add(i))
+            raise DataError(f"dataset {self.name!r}: image id {repeated!r} appears more than once in the gallery")
         for protocol, sets in self.relevance.items():
             if len(sets) != len(self.queries):
-                raise ValueError(f"dataset {self.name!r}: protocol {protocol!r} has {len(sets)} relevance sets for {len(self.queries)} queries")
+                raise DataError(f"dataset {self.name!r}: protocol {protocol!r} has {len(sets)} relevance sets for {len(self.queries)} queries")
 
     @property
     def protocols(self) -> list[str]:

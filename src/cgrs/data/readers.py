@@ -11,7 +11,7 @@ from typing import Any, Iterator, Sequence
 
 from ..errors import DataError
 from ..io import load_json, read_text
-from ..registry import Registry
+from ..registry import Options, Registry
 from .dataset import Dataset, GalleryImage, Query
 
 READERS: Registry[Dataset] = Registry("dataset reader")
@@ -40,11 +40,22 @@ def _require(record: dict[str, Any], name: str, kind: type | tuple[type, ...], w
 def iter_jsonl(path: Path) -> Iterator[tuple[int, dict[str, Any]]]:
     """(line number, record) for each non-blank line; a bad line raises naming file and line."""
     try:
-        handle = open(path, encoding="utf-8")
+        handle = open(path, "rb")
     except FileNotFoundError as exc:
         raise DataError(f"file not found: {path}") from exc
+    except IsADirectoryError as exc:
+        raise DataError(f"{path}: is a folder, expected a JSONL file") from exc
+    except OSError as exc:
+        raise DataError(f"cannot read {path}: {exc.strerror or exc}") from exc
     with handle:
-        for number, line in enumerate(handle, start=1):
+        for number, raw in enumerate(handle, start=1):
+            try:
+                line = raw.decode("utf-8")
+            except UnicodeDecodeError as exc:
+                raise DataError(f"{path}:{number}: not UTF-8 (byte 0x{raw[exc.start]:02x} at column {exc.start + 1}); "
+                                "save the file as UTF-8") from exc
+            if number == 1:
+                line = line.removeprefix("\ufeff")  # a byte-order mark is not part of the first record
             if not line.strip():
                 continue
             try:
@@ -66,7 +77,36 @@ def find_captions_file(root: Path) -> Path:
     return root / "captions.jsonl" if root.is_dir() else root
 
 
-@READERS.register("captions-jsonl", "captions JSONL (UCM-Captions style): one image per line with its captions")
+class CaptionsReaderOptions(Options):
+    """Options of the ``captions-jsonl`` reader."""
+
+    path: Path
+    split: str | None = None
+    check_files: bool = True
+
+
+class GeoTextReaderOptions(Options):
+    """Options of the ``geotext`` reader."""
+
+    path: Path
+    image_root: Path | None = None
+    off_by_one: bool = False
+    check_files: bool = True
+
+
+class FolderReaderOptions(Options):
+    """Options of the ``folder`` reader."""
+
+    path: Path
+    queries: Path | None = None
+
+
+def _is_captions(path: Path) -> bool:
+    return (path.is_dir() and (path / "captions.jsonl").is_file()) or path.suffix == ".jsonl"
+
+
+@READERS.register("captions-jsonl", "captions JSONL (UCM-Captions style): one image per line with its captions",
+                  options=CaptionsReaderOptions, argument=None, detect=_is_captions)
 def read_captions_jsonl(path: str | Path, split: str | None = None, check_files: bool = True) -> Dataset:
     """Read a captions JSONL file (or the folder holding ``captions.jsonl``).
 
@@ -154,7 +194,8 @@ def building_labels(image_ids: Sequence[str], off_by_one: bool = False) -> list[
     return labels
 
 
-@READERS.register("geotext", "GeoText-1652 test json (test_951_version.json): building-level relevance")
+@READERS.register("geotext", "GeoText-1652 test json (test_951_version.json): building-level relevance",
+                  options=GeoTextReaderOptions, argument=None, detect=lambda path: path.suffix == ".json")
 def read_geotext_json(path: str | Path, image_root: str | Path | None = None, off_by_one: bool = False,
                       check_files: bool = True) -> Dataset:
     """Read a GeoText-1652 test file: one record per image, ``caption`` a list of query texts.
@@ -166,13 +207,20 @@ def read_geotext_json(path: str | Path, image_root: str | Path | None = None, of
     records = load_json(file)
     if not isinstance(records, list):
         raise DataError(f"{file}: expected a JSON list of records, got {type(records).__name__}")
+    if not records:
+        raise DataError(f"{file}: no records (expected a list of {{\"image_id\", \"image\", \"caption\"}} objects)")
     images: list[GalleryImage] = []
     queries: list[Query] = []
+    first: dict[str, int] = {}
     for number, record in enumerate(records):
         where = f"{file}: record {number}"
         if not isinstance(record, dict):
             raise DataError(f"{where}: expected an object, got {type(record).__name__}")
         image_id = _require(record, "image_id", str, where)
+        if image_id in first:
+            raise DataError(f"{where}: field 'image_id': duplicate {image_id!r} (first in record {first[image_id]}); "
+                            "each image must appear once")
+        first[image_id] = number
         rel = _require(record, "image", str, where)
         texts = _require(record, "caption", (list, str), where)
         texts = [texts] if isinstance(texts, str) else texts
@@ -212,7 +260,8 @@ def read_queries_file(path: Path) -> list[Query]:
     return queries
 
 
-@READERS.register("folder", "an image folder plus a queries file (q_00001<TAB>text); no relevance")
+@READERS.register("folder", "an image folder plus a queries file (q_00001<TAB>text); no relevance",
+                  options=FolderReaderOptions, argument=None, detect=lambda path: path.is_dir())
 def read_image_folder(path: str | Path, queries: str | Path | None = None) -> Dataset:
     """Every image file under ``path`` (id = file name without extension) and the queries file, if any."""
     root = Path(path)
@@ -228,16 +277,20 @@ def read_image_folder(path: str | Path, queries: str | Path | None = None) -> Da
 
 def open_dataset(path: str | Path, split: str | None = None, queries: str | Path | None = None,
                  image_root: str | Path | None = None, off_by_one: bool = False) -> Dataset:
-    """Pick the reader from what ``path`` is: captions JSONL (file or folder), GeoText json, or image folder."""
+    """Pick the reader from what ``path`` is (each reader's ``detect``, through ``READERS``): captions JSONL
+    (file or folder), GeoText json, or image folder; the arguments a reader does not take are not passed.
+
+    Example:
+        >>> from cgrs.assets import DEMO_GALLERY
+        >>> len(open_dataset(DEMO_GALLERY, "val").images)  # doctest: +SKIP
+        210
+    """
     p = Path(path)
-    if p.is_dir() and (p / "captions.jsonl").is_file():
-        return read_captions_jsonl(p, split)
-    if p.is_dir():
-        return read_image_folder(p, queries)
-    if p.suffix == ".jsonl":
-        return read_captions_jsonl(p, split)
-    if p.suffix == ".json":
-        return read_geotext_json(p, image_root, off_by_one)
-    if not p.exists():
-        raise DataError(f"dataset not found: {p}")
-    raise DataError(f"{p}: unknown dataset format (expected a captions .jsonl, a GeoText .json or an image folder)")
+    name = READERS.detect(p)
+    if name is None:
+        if not p.exists():
+            raise DataError(f"dataset not found: {p}")
+        raise DataError(f"{p}: unknown dataset format (expected a captions .jsonl, a GeoText .json or an image folder)")
+    given = {"split": split, "queries": queries, "image_root": image_root, "off_by_one": off_by_one or None}
+    accepted = READERS.backend(name).options.model_fields
+    return READERS.create(name, path=p, **{k: v for k, v in given.items() if v is not None and k in accepted})

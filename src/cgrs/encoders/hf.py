@@ -2,14 +2,16 @@
 
 from __future__ import annotations
 
-import hashlib
 from pathlib import Path
-from typing import Sequence
+from typing import Literal, Sequence
 
 import numpy as np
 from PIL import Image
+from pydantic import Field
 
 from ..errors import ModelLoadError
+from ..fingerprint import weights_fingerprint
+from ..registry import Options
 from .base import ENCODERS, DualEncoder, l2_normalize
 
 
@@ -22,22 +24,30 @@ def _features(output) -> torch.Tensor:  # noqa: F821
     return output
 
 
-def _weights_fingerprint(source: str) -> str:
-    """A short hash of a local model folder's weight files (size + mtime), so retrained weights get a new id."""
-    path = Path(source)
-    if not path.is_dir():
-        return source
-    digest = hashlib.sha256()
-    for file in sorted(path.glob("*.safetensors")) + sorted(path.glob("*.bin")):
-        stat = file.stat()
-        digest.update(f"{file.name}:{stat.st_size}:{int(stat.st_mtime)}".encode())
-    return f"{path.resolve()}@{digest.hexdigest()[:12]}"
+class HFEncoderOptions(Options):
+    """Options of ``hf:<model>``."""
+
+    device: str | None = None
+    dtype: Literal["float32", "float16", "bfloat16"] | None = None   # None: float16 on CUDA, float32 on CPU
+    revision: str | None = None          # hub branch, tag or commit (part of the id once resolved)
+    image_batch_size: int = Field(32, ge=1)
+    text_batch_size: int = Field(128, ge=1)
+    max_length: int | None = Field(None, ge=1)
 
 
-@ENCODERS.register("hf", "transformers dual encoder (CLIP, SigLIP, ...): hf:<hub id or local folder>")
+@ENCODERS.register("hf", "transformers dual encoder (CLIP, SigLIP, ...): hf:<hub id or local folder>",
+                   options=HFEncoderOptions, argument="hub id or local folder", required=True)
 class HFDualEncoder(DualEncoder):
+    """A transformers model with ``get_image_features``/``get_text_features``; its ``id`` names the weights
+    (a folder's content digest, or the hub commit they were resolved to).
+
+    Example:
+        >>> encoder = HFDualEncoder("openai/clip-vit-base-patch32", device="cpu")  # doctest: +SKIP
+    """
+
     def __init__(self, model: str, device: str | None = None, dtype: str | None = None,
-                 image_batch_size: int = 32, text_batch_size: int = 128, max_length: int | None = None) -> None:
+                 image_batch_size: int = 32, text_batch_size: int = 128, max_length: int | None = None,
+                 revision: str | None = None) -> None:
         import torch
         from transformers import AutoModel, AutoProcessor
 
@@ -45,8 +55,8 @@ class HFDualEncoder(DualEncoder):
         self.device = device or ("cuda" if torch.cuda.is_available() else "cpu")
         torch_dtype = getattr(torch, dtype) if dtype else (torch.float16 if self.device.startswith("cuda") else torch.float32)
         try:
-            self.processor = AutoProcessor.from_pretrained(model)
-            self.model = AutoModel.from_pretrained(model, dtype=torch_dtype).to(self.device).eval()
+            self.processor = AutoProcessor.from_pretrained(model, revision=revision)
+            self.model = AutoModel.from_pretrained(model, dtype=torch_dtype, revision=revision).to(self.device).eval()
         except Exception as exc:
             raise ModelLoadError(f"cannot load dual encoder {model!r} with transformers: {exc}") from exc
         if not (hasattr(self.model, "get_image_features") and hasattr(self.model, "get_text_features")):
@@ -59,7 +69,9 @@ class HFDualEncoder(DualEncoder):
         self.dim = int(getattr(config, "projection_dim", 0) or getattr(config, "text_config", config).hidden_size)
         # SigLIP is trained with max_length padding; CLIP with dynamic padding.
         self._padding = "max_length" if "siglip" in type(self.model).__name__.lower() else True
-        self.id = f"hf:{_weights_fingerprint(model)}"
+        path = Path(model).expanduser()
+        name = str(path.resolve()) if path.exists() else model
+        self.id = f"hf:{name}@{weights_fingerprint(model, revision, self.model)}"
 
     def encode_images(self, images: Sequence[Image.Image]) -> np.ndarray:
         torch = self._torch

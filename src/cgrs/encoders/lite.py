@@ -15,7 +15,6 @@ folder shipped in ``cgrs/assets/lite``, ``lite:<folder>`` another trained folder
 
 from __future__ import annotations
 
-import hashlib
 import json
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -25,6 +24,8 @@ import numpy as np
 from PIL import Image
 
 from ..errors import ModelLoadError
+from ..fingerprint import file_digest
+from ..registry import Options
 from .base import ENCODERS, DualEncoder, l2_normalize
 
 ASSETS = Path(__file__).resolve().parent.parent / "assets"
@@ -168,7 +169,11 @@ _STAGE_ENDS = {4: "r3", 10: "r4", 15: "r5"}
 
 
 class TextBackbone:
-    """Frozen all-MiniLM-L6-v2 (AutoModel): pooled token states (``TEXT_PARTS``)."""
+    """Frozen all-MiniLM-L6-v2 (AutoModel): pooled token states (``TEXT_PARTS``).
+
+    Pooled here, not with sentence-transformers' ``Pooling``: it pools only the last layer, and the
+    heads also read the mean of layer 3 (one forward pass gives all three parts).
+    """
 
     def __init__(self, model_path: str | Path | None = None, device: str | None = None,
                  max_length: int = TEXT_MAX_LENGTH) -> None:
@@ -309,10 +314,6 @@ def build_heads(config: LiteHeadConfig):
     return heads
 
 
-def file_digest(path: Path) -> str:
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
-
-
 STORAGE_DTYPE = "float16"   # heads are stored in half precision (half the size; recall unchanged)
 
 
@@ -436,7 +437,14 @@ class LiteEncoder(DualEncoder):
         return self.embed_text_features(self.text_backbone.features(texts))
 
 
-@ENCODERS.register("lite", "embedded default: frozen EfficientNet-Lite0 + MiniLM with trained heads; lite:<folder> for another")
+class LiteOptions(Options):
+    """Options of ``lite`` / ``lite:<folder>``."""
+
+    device: str | None = None
+
+
+@ENCODERS.register("lite", "embedded default: frozen EfficientNet-Lite0 + MiniLM with trained heads; lite:<folder> for another",
+                   options=LiteOptions, argument="folder")
 def lite_encoder(folder: str | None = None, device: str | None = None) -> LiteEncoder:
     """Embedded default: frozen EfficientNet-Lite0 + MiniLM with trained heads (``lite:<folder>`` for another)."""
     return LiteEncoder(folder or None, device=device)

@@ -10,6 +10,7 @@ from ..registry import Registry
 if TYPE_CHECKING:  # no import cycle at run time: pipeline.core imports this package
     from ..captioners import CaptionRunReport
     from ..data.dataset import GalleryImage
+    from ..pipeline.config import PipelineConfig
     from ..pipeline.core import Pipeline
 
 Progress = Callable[[int], None]
@@ -38,17 +39,43 @@ class Executor(ABC):
 EXECUTORS: Registry[Executor] = Registry("executor")
 
 
+def validate_executor(config: PipelineConfig) -> dict:
+    """Check ``executor`` and ``executor_options`` of a config (nothing starts); returns the typed options.
+
+    Raises DataError (one line naming the executor, the option and where it came from) or
+    UnknownBackendError. Example: ``validate_executor(PipelineConfig(executor="ray"))`` -> ``{}``.
+    """
+    from ..factory import option_sources
+
+    options = dict(config.executor_options)
+    return EXECUTORS.validate(config.executor, options, option_sources(config, "executor", options))
+
+
+def build_executor(config: PipelineConfig) -> Executor:
+    """The executor a config names (``executor``, ``executor_options``), validated first."""
+    from ..factory import option_sources
+
+    options = dict(config.executor_options)
+    return EXECUTORS.create(config.executor, option_sources(config, "executor", options), **options)
+
+
 def executor_for(pipeline: Pipeline) -> Executor:
-    """The executor a pipeline's config names (``executor``, ``executor_options``)."""
-    return EXECUTORS.create(pipeline.config.executor, **pipeline.config.executor_options)
+    """The executor a pipeline's config names (``build_executor``)."""
+    return build_executor(pipeline.config)
 
 
 def with_options(config, executor_options: dict | None = None, index_options: dict | None = None):
     """A copy of a ``PipelineConfig`` whose executor and index options are updated key by key (command-line
     flags over a config file's tables), leaving the other keys as the file set them."""
-    update = {}
-    if executor_options:
-        update["executor_options"] = {**config.executor_options, **{k: v for k, v in executor_options.items() if v is not None}}
-    if index_options:
-        update["index_options"] = {**config.index_options, **index_options}
-    return config.model_copy(update=update) if update else config
+    update: dict[str, dict] = {}
+    flags = {"executor_options": {k: v for k, v in (executor_options or {}).items() if v is not None},
+             "index_options": dict(index_options or {})}
+    for field, given in flags.items():
+        if given:
+            update[field] = {**getattr(config, field), **given}
+    if not update:
+        return config
+    copy = config.model_copy(update=update)
+    copy._sources = {**getattr(config, "_sources", {}),
+                     **{f"{field}.{key}": "flag" for field, given in flags.items() for key in given}}
+    return copy

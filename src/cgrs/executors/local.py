@@ -7,6 +7,7 @@ from typing import TYPE_CHECKING, Sequence
 import numpy as np
 
 from .base import EXECUTORS, Executor, Progress
+from .ray_executor import RayOptions
 
 if TYPE_CHECKING:
     from ..captioners import CaptionRunReport
@@ -14,7 +15,13 @@ if TYPE_CHECKING:
     from ..pipeline.core import Pipeline
 
 
-@EXECUTORS.register("local", "this process: the pipeline's encoder and captioner, batches in order")
+class LocalOptions(RayOptions):
+    """``local`` takes the ``ray`` executor's options and ignores them (one config file can carry both);
+    any other key is an error."""
+
+
+@EXECUTORS.register("local", "this process: the pipeline's encoder and captioner, batches in order",
+                    options=LocalOptions, argument=None)
 class LocalExecutor(Executor):
     """Embeds ``image_batch_size`` images at a time with the pipeline's encoder; captions through the
     runner (batched local models, concurrent remote APIs). Options meant for other executors are ignored,

@@ -1,7 +1,7 @@
 """``ray``: embedding and captioning on a Ray cluster (Ray Data ``map_batches`` over an actor pool).
 
-Each actor builds the model once (``Pipeline(config).encoder`` / ``.captioner``, exactly as the
-driver does) and then maps batches of ``batch_size`` images; GPUs and CPUs per actor are options.
+Each actor builds the model once (``cgrs.factory.build_encoder`` / ``build_captioner`` from the
+driver's config, exactly as the driver does; never a whole pipeline) and then maps batches of ``batch_size`` images; GPUs and CPUs per actor are options.
 Workers read the images from their paths, so the gallery must be visible at the same path on every
 node (a shared file system or the same mount).
 
@@ -23,13 +23,15 @@ import logging
 import math
 import os
 import re
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Iterator, Sequence
 
 import numpy as np
+from pydantic import Field, field_validator
 
-from ..errors import CgrsError, DataError, ModelLoadError
+from ..errors import CgrsError, ModelLoadError
+from ..registry import Options, validate_options
 from .base import EXECUTORS, Executor, Progress
 
 if TYPE_CHECKING:
@@ -42,33 +44,23 @@ log = logging.getLogger(__name__)
 MAX_BLOCKS = 4096   # input blocks of a job; a block is the unit Ray retries and the driver commits
 
 
-@dataclass
-class RayOptions:
+class RayOptions(Options):
     """Options of the ``ray`` executor (``executor_options`` in the config)."""
 
     ray_address: str | None = None       # "auto", "ray://host:10001", host:port; None: RAY_ADDRESS or a local cluster
-    num_actors: int | None = None        # actor pool size; default: GPUs / num_gpus, or the cluster's CPUs
-    num_gpus: float = 0.0                # GPUs per actor (fractions share a GPU)
-    num_cpus: float | None = None        # CPUs per actor; default 1, less on a small cluster (see _plan)
-    batch_size: int | None = None        # images per actor call; default image_batch_size / captioner.batch_size
-    worker_imports: list[str] = field(default_factory=list)   # modules that register backends, imported on workers
+    num_actors: int | None = Field(None, ge=1)   # actor pool size; default: GPUs / num_gpus, or the cluster's CPUs
+    num_gpus: float = Field(0.0, ge=0)   # GPUs per actor (fractions share a GPU)
+    num_cpus: float | None = Field(None, gt=0)   # CPUs per actor; default 1, less on a small cluster (see _plan)
+    batch_size: int | None = Field(None, ge=1)   # images per actor call; default image_batch_size / captioner.batch_size
+    worker_imports: list[str] = Field(default_factory=list)   # modules that register backends, imported on workers
     runtime_env: dict[str, Any] | None = None                 # passed to ray.init (pip, env_vars, working_dir ...)
-    shard_rows: int | None = None        # embedding-store shard size for this run (default: the store's)
-    flush_s: float | None = None         # write a shard at least this often (default: the store's, 10 s)
+    shard_rows: int | None = Field(None, ge=1)   # embedding-store shard size for this run (default: the store's)
+    flush_s: float | None = Field(None, gt=0)    # write a shard at least this often (default: the store's, 10 s)
 
+    @field_validator("worker_imports", mode="before")
     @classmethod
-    def parse(cls, options: dict[str, Any]) -> RayOptions:
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(options) - known)
-        if unknown:
-            raise DataError(f"executor_options: unknown ray option(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
-        values = dict(options)
-        if isinstance(values.get("worker_imports"), str):
-            values["worker_imports"] = [m for m in values["worker_imports"].split(",") if m.strip()]
-        try:
-            return cls(**values)
-        except TypeError as exc:
-            raise DataError(f"executor_options: {exc}") from exc
+    def _comma_list(cls, value: Any) -> Any:
+        return [m.strip() for m in value.split(",") if m.strip()] if isinstance(value, str) else value
 
 
 def _ray():
@@ -122,11 +114,11 @@ class EmbedWorker:
         self.encoder, self.fatal = None, ""
         try:
             _worker_setup(imports, threads)
+            from ..factory import build_encoder
             from ..pipeline.config import PipelineConfig
-            from ..pipeline.core import Pipeline
 
-            self.pipeline = Pipeline(PipelineConfig(**config))
-            self.encoder = self.pipeline.encoder
+            self.config = PipelineConfig(**config)
+            self.encoder = build_encoder(self.config)
         except Exception as exc:  # reported through the results: Ray would only say "actor died"
             self.fatal = _error_text(exc)
 
@@ -140,7 +132,7 @@ class EmbedWorker:
                     "encoder_id": np.asarray([""] * len(images)), "error": np.asarray([self.fatal] * len(images), dtype=object)}
         error = ""
         try:
-            vectors = np.asarray(self.encoder.encode_images(load_images(images, self.pipeline.config.workers)),
+            vectors = np.asarray(self.encoder.encode_images(load_images(images, self.config.workers)),
                                  dtype=np.float32)
         except CgrsError as exc:  # a bad image: sent back as data, raised on the driver as the same error
             error = _error_text(exc)
@@ -174,10 +166,10 @@ class CaptionWorker:
         self.captioner, self.fatal = None, ""
         try:
             _worker_setup(imports, threads)
+            from ..factory import build_captioner
             from ..pipeline.config import PipelineConfig
-            from ..pipeline.core import Pipeline
 
-            self.captioner = Pipeline(PipelineConfig(**config)).captioner
+            self.captioner = build_captioner(PipelineConfig(**config))
         except Exception as exc:  # reported through the results: Ray would only say "actor died"
             self.fatal = _error_text(exc)
 
@@ -227,12 +219,15 @@ class _Plan:
     threads: int | None
 
 
-@EXECUTORS.register("ray", "a Ray cluster: Ray Data map_batches over an actor pool, one model load per actor")
+@EXECUTORS.register("ray", "a Ray cluster: Ray Data map_batches over an actor pool, one model load per actor",
+                    options=RayOptions, argument=None)
 class RayExecutor(Executor):
+    """Runs the gallery stages on a Ray cluster (``RayOptions``)."""
+
     name = "ray"
 
     def __init__(self, **options: Any) -> None:
-        self.options = RayOptions.parse(options)
+        self.options = validate_options(RayOptions, options, "executor 'ray'")
 
     # cluster --------------------------------------------------------------------------------------------
     def connect(self):

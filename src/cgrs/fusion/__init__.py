@@ -48,10 +48,35 @@ def _zscore() -> Normalizer:
     return apply
 
 
+def resolve_normalization(normalization: str, rescored: bool) -> str:
+    """``auto`` made concrete: ``minmax`` when the coarse score is a rescorer's (not a cosine), else ``none``.
+
+    Example:
+        >>> resolve_normalization("auto", rescored=True), resolve_normalization("zscore", rescored=False)
+        ('minmax', 'zscore')
+
+    Names other than ``auto`` pass through; ``NORMALIZERS`` rejects an unknown one when fusing.
+    """
+    if normalization == "auto":
+        return "minmax" if rescored else "none"
+    return normalization
+
+
 def fuse(coarse: np.ndarray, semantic: np.ndarray, alpha: float, normalization: str = "none") -> np.ndarray:
-    """Fused scores, same shape as the inputs (queries x candidates, or one candidate list)."""
+    """Fused scores, same shape as the inputs (queries x candidates, or one candidate list).
+
+    Args:
+        coarse: coarse scores (ITC cosines or rescorer scores).
+        semantic: caption cosines of the same candidates.
+        alpha: weight of the coarse score, in [0, 1].
+        normalization: ``none`` | ``minmax`` | ``zscore`` (``auto`` is resolved as for cosines: ``none``).
+
+    Returns:
+        ``alpha * norm(coarse) + (1 - alpha) * norm(semantic)`` as float32.
+    """
     if not 0.0 <= alpha <= 1.0:
         raise ValueError(f"alpha must be in [0, 1], got {alpha}")
+    normalization = resolve_normalization(normalization, rescored=False)
     norm = NORMALIZERS.create(normalization)
     sem = np.asarray(semantic, dtype=np.float32)
     if normalization != "none":
@@ -59,12 +84,25 @@ def fuse(coarse: np.ndarray, semantic: np.ndarray, alpha: float, normalization: 
     return (alpha * norm(coarse) + (1.0 - alpha) * sem).astype(np.float32)
 
 
+def fused_order(coarse: np.ndarray, semantic: np.ndarray, alpha: float,
+                normalization: str = "none") -> tuple[np.ndarray, np.ndarray]:
+    """(order, fused scores in that order) of each candidate list, best first; equal fused scores keep
+    the coarse order (stable sort). The one place a fused ranking is sorted."""
+    final = fuse(np.atleast_2d(coarse), np.atleast_2d(semantic), alpha, normalization)
+    order = np.argsort(-final, axis=-1, kind="stable")
+    return order, np.take_along_axis(final, order, axis=-1)
+
+
 def rerank(candidates: np.ndarray, coarse: np.ndarray, semantic: np.ndarray, alpha: float,
            normalization: str = "none") -> tuple[np.ndarray, np.ndarray]:
     """Re-sort each query's candidate list by the fused score (stable: ties keep the coarse order).
 
     Returns (reordered candidates, their fused scores).
+
+    Example:
+        >>> import numpy as np
+        >>> rerank(np.array([[7, 8]]), np.array([[0.9, 0.1]]), np.array([[0.0, 1.0]]), alpha=0.3)[0].tolist()
+        [[8, 7]]
     """
-    final = fuse(coarse, semantic, alpha, normalization)
-    order = np.argsort(-final, axis=-1, kind="stable")
-    return np.take_along_axis(candidates, order, axis=-1), np.take_along_axis(final, order, axis=-1)
+    order, final = fused_order(coarse, semantic, alpha, normalization)
+    return np.take_along_axis(np.atleast_2d(candidates), order, axis=-1), final

@@ -1,42 +1,124 @@
-"""Exact cosine search: blocked matrix products and top-k, in torch (multi-threaded BLAS and topk).
+"""Exact cosine search: a fast scan in bf16 (or fp32), certified by an error bound, re-scored exactly.
 
-Query batches are scored against gallery blocks; each block keeps only its own top-k, and one final
-top-k over the (blocks x k) survivors gives the answer. Working memory is one (query batch x block)
-score matrix whatever the gallery size, and a gallery held as memory-mapped shards (or one
-memory-mapped matrix) is read block by block, never gathered into one array. With
-``release_pages`` the pages of a memory-mapped block are handed back to the kernel after the block
-is scored, so the process's resident memory stays bounded too (the file stays in the page cache).
+How a search runs (``exact_search``):
+
+1. **Scan.** Query batches are multiplied with gallery blocks in the *scan precision*: bf16 through
+   torch's oneDNN matmul (AMX / AVX-512-BF16 tiles) where the CPU has native bf16, else fp32 (MKL).
+   The gallery is kept once in bf16 beside the fp32 rows (``prepare_gallery``); a memory-mapped
+   gallery stays memory-mapped and is read block by block, never gathered into one array.
+2. **Hierarchical selection.** A full top-k over the score matrix costs as much as the bf16 product
+   itself, so each block's columns are split into groups of ``GROUP`` and only the group maxima are
+   reduced (one cache-resident pass). A running k-th largest group maximum ``m_k`` per query gives a
+   threshold (below); only groups whose maximum reaches it are kept, with their scan scores.
+3. **Certification.** With an error bound ``e(a) = A + B|a|`` on a scan score ``a`` (derivation
+   below), the k-th best true score is at least ``lo = t_k - A - B|t_k|`` where ``t_k`` is the k-th
+   best scan score (and ``m_k <= t_k``). Any row whose scan score could still reach ``lo``
+   (``a + A + B|a| >= lo``) is a candidate; every other row is certainly outside the top-k.
+4. **Re-score.** Candidates are re-scored from the fp32 rows with float64 sums; the score of a pair is
+   ``float32(q . g)`` (the dot product correctly rounded up to a 1e-14 sum error), and the top-k is
+   ordered by that score, equal scores the **higher gallery row first** (the GeoText-1652 / X-VLM
+   evaluation order: argsort, then reversed). Every precision gives this same answer.
+5. **Fallback.** A query whose candidates exceed ``max_candidates`` groups (the bound cannot certify
+   its k-th place: near-ties in bulk, duplicate or zero rows, a zero query) is scanned again in fp32,
+   whose bound is 2^16 times tighter; if even that cannot narrow it, it is scanned alone with no cap.
+
+Error bound (u = 2^-8, the unit roundoff of bf16 (8 significant bits, round to nearest even);
+u32 = 2^-24; x^ = bf16(x); dq = q^ - q, dg = g^ - g, computed exactly in float64):
+
+* input rounding: ``q^.g^ - q.g = q.dg + dq.g^``, so by Cauchy-Schwarz
+  ``|q^.g^ - q.g| <= |q| |dg| + |dq| |g^|`` (the norms are measured, not assumed: |dg| ~ 0.4 u |g|);
+* accumulation: oneDNN multiplies bf16 pairs exactly in fp32 and sums in fp32, so the computed sum
+  ``p`` has ``|p - q^.g^| <= gamma_d |q^| |g^|`` with ``gamma_d = d u32 / (1 - d u32)`` (any order);
+* output rounding: the product is stored in bf16, ``a = bf16(p)``, so ``|a - p| <= u/(1-u) |a|``;
+* final rounding: scores are compared as float32, and ``fl32(x) >= fl32(y)`` only implies
+  ``x >= y - 2 u32 |y|``: the window widens by ``2 u32 |q| max|g|``.
+
+Hence ``A = |q| max|dg| + |dq| max|g^| + (gamma_d + 2 u32) (1 + u) |q| max|g^|`` and ``B = u/(1-u)``,
+inflated by 2^-10 relative for the float64 arithmetic of the threshold itself (denormal flushing by
+AMX moves a product by < 2^-126, far inside that). The fp32 scan has ``dq = dg = 0`` and ``B = 0``.
 """
 
 from __future__ import annotations
 
 import contextlib
 import ctypes
+import functools
+import math
 import mmap
 import warnings
-from typing import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal, Sequence
 
 import numpy as np
 import torch
+from pydantic import Field
 
+from ..errors import DataError
+from ..registry import Options
 from .base import INDEXES, VectorIndex
 
-# A (query batch x gallery block) float32 score matrix of about 16-32 MB stays in the last-level cache
-# of a server CPU; bigger blocks only cost memory. Tuned on 2 cores (bench/bench_search.py).
+Precision = Literal["auto", "bf16", "fp32"]
+PRECISIONS = ("auto", "bf16", "fp32")
+
+# A (query batch x gallery block) score tile of a few MB stays in the L2/L3 cache while its group
+# maxima are taken; bigger blocks only spill to memory.
 DEFAULT_QUERY_BATCH = 512
-DEFAULT_GALLERY_BLOCK = 16_384
+DEFAULT_GALLERY_BLOCK = 4096
+# Columns per group of the hierarchical selection: a block's maxima are 1/GROUP of its scores.
+GROUP = 32
+# Super-groups per k of the running lower bound on t_k (the k-th best of their maxima); more = a
+# tighter bound (fewer kept groups), each refresh a top-k over this many values per query.
+SUPER_GROUPS_PER_K = 8
+# Groups a query may keep before the bound is declared unable to certify it (then: fp32 scan).
+DEFAULT_MAX_CANDIDATES = 256
 # Below this many multiply-adds a search runs on one thread: waking a thread pool costs more than the
 # work (and far more when other jobs preempt the pool's threads, as on a shared machine).
 SINGLE_THREAD_MACS = 1 << 24
-# Fewer queries than a batch get proportionally longer blocks (same score-matrix size, fewer calls),
-# up to this many bytes of gallery per block (the resident bound of a memory-mapped search).
+# Fewer queries than a batch get proportionally longer blocks (same score-tile size, fewer calls),
+# up to this many bytes of fp32 gallery per block (the resident bound of a memory-mapped search).
 MAX_BLOCK_BYTES = 64 << 20
+
+_U = {"bf16": 2.0 ** -8, "fp32": 0.0}  # unit roundoff of the scan's input and output rounding
+_U32 = 2.0 ** -24
+_SAFETY = 1 + 2.0 ** -10
+_SCAN_DTYPE = {"bf16": torch.bfloat16, "fp32": torch.float32}
 
 
 def topk_rows(scores: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
     """Best-first top-k of each row."""
     k = min(k, scores.shape[1])
     return torch.topk(scores, k, dim=1, largest=True, sorted=True)
+
+
+@functools.lru_cache(maxsize=1)
+def cpu_features() -> dict:
+    """What the CPU offers for the scan: torch's capability level, the relevant /proc/cpuinfo flags and
+    whether bf16 is native (AMX or AVX-512-BF16, used through oneDNN).
+
+    Example: ``cpu_features()["native_bf16"]`` is True on a Sapphire Rapids Xeon."""
+    flags: set[str] = set()
+    with contextlib.suppress(OSError):
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("flags"):
+                flags = set(line.split(":", 1)[1].split())
+                break
+    wanted = ("avx512f", "avx512_bf16", "amx_bf16", "amx_tile", "amx_int8", "avx512_fp16")
+    present = sorted(f for f in wanted if f in flags)
+    native = bool({"amx_bf16", "avx512_bf16"} & flags) and torch.backends.mkldnn.is_available()
+    return {"capability": torch.backends.cpu.get_cpu_capability(), "flags": present, "native_bf16": native}
+
+
+def resolve_precision(precision: str) -> str:
+    """``auto`` -> ``bf16`` where the CPU has native bf16, else ``fp32``; ``bf16`` / ``fp32`` as given.
+
+    Example: ``resolve_precision("fp32") == "fp32"``."""
+    if precision not in PRECISIONS:
+        raise DataError(f"exact index: precision {precision!r} is not one of {', '.join(PRECISIONS)}; "
+                        "pick one (auto uses bf16 where the CPU has native bf16)")
+    if precision == "auto":
+        return "bf16" if cpu_features()["native_bf16"] else "fp32"
+    return precision
 
 
 def _as_tensor(block: np.ndarray) -> torch.Tensor:
@@ -83,109 +165,426 @@ def _threads(n: int | None):
         torch.set_num_threads(old)
 
 
-def exact_search(queries: np.ndarray, gallery: np.ndarray | Sequence[np.ndarray], k: int,
-                 query_batch: int | None = None, gallery_block: int | None = None,
-                 release: bool | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Top-k inner products of ``queries`` against ``gallery`` (one matrix or a list of shards).
+@contextlib.contextmanager
+def _fp32_matmul():
+    """fp32 products in full fp32 (the bound assumes it), even where a caller allowed tf32/bf16."""
+    old = torch.get_float32_matmul_precision()
+    if old == "highest":
+        yield
+        return
+    torch.set_float32_matmul_precision("highest")
+    try:
+        yield
+    finally:
+        torch.set_float32_matmul_precision(old)
 
-    Returns (scores, indices), each (n_queries, k), best first; indices count rows across the shards
-    in order. ``release`` (default: on for memory-mapped shards) returns each block's pages after use.
+
+@dataclass
+class PreparedGallery:
+    """A gallery ready to scan: the fp32 shards (memory-mapped ones stay so), their row offsets, the
+    bf16 copy (``scan``; None = fp32 scans, or bf16 blocks converted on the fly) and the norms the
+    error bound needs (``max_norm`` = max |g|, ``max_scan_norm`` = max |bf16(g)|, ``max_delta`` =
+    max |bf16(g) - g|)."""
+
+    shards: list[np.ndarray]
+    offsets: np.ndarray
+    total: int
+    dim: int
+    precision: str
+    scan: torch.Tensor | None
+    max_norm: float
+    max_scan_norm: float
+    max_delta: float
+
+    @property
+    def nbytes_scan(self) -> int:
+        return 0 if self.scan is None else self.scan.numel() * self.scan.element_size()
+
+    def rows(self, index: np.ndarray, release: bool | None = None) -> np.ndarray:
+        """fp32 gallery rows by global index (across the shards), as one (len(index), dim) array.
+        Reading scattered rows of a memory map faults in whole neighbourhoods of pages (the kernel's
+        fault-around), so with ``release`` (default on) a memory-mapped shard's pages are handed back after."""
+        which = np.searchsorted(self.offsets, index, side="right") - 1
+        out = np.empty((len(index), self.dim), dtype=np.float32)
+        for s in np.unique(which):
+            sel = slice(None) if len(self.shards) == 1 else which == s
+            part = index[sel] - self.offsets[s]
+            if len(part):
+                out[sel] = self.shards[s][part]
+                if release is None or release:
+                    release_pages(self.shards[s])
+        return out
+
+
+def prepare_gallery(gallery: np.ndarray | Sequence[np.ndarray] | PreparedGallery, precision: str = "auto",
+                    keep_scan: bool = True, release: bool | None = None,
+                    block_values: int = 1 << 18) -> PreparedGallery:
+    """Measure the gallery's norms for the error bound and (``keep_scan``) keep a bf16 copy of it.
+
+    ``gallery``: one (n, d) matrix or a list of shards (memory maps stay memory-mapped: they are read
+    in blocks of ``block_values`` values, their pages released after each unless ``release`` is False).
+    Returns a ``PreparedGallery``; one already prepared is returned as is.
+    Example: ``prepare_gallery(vectors, "bf16").scan.dtype == torch.bfloat16``.
+    """
+    if isinstance(gallery, PreparedGallery):
+        return gallery
+    precision = resolve_precision(precision)
+    shards = [gallery] if isinstance(gallery, np.ndarray) else list(gallery)
+    dims = {s.shape[1] for s in shards if s.ndim == 2 and len(s)}
+    if len(dims) > 1:
+        raise DataError(f"gallery shards have different dimensions {sorted(dims)}: embed them with one encoder")
+    dim = dims.pop() if dims else (shards[0].shape[1] if shards and shards[0].ndim == 2 else 0)
+    lengths = [len(s) for s in shards]
+    total = int(sum(lengths))
+    offsets = np.cumsum([0] + lengths[:-1]).astype(np.int64)
+    scan = torch.empty((total, dim), dtype=torch.bfloat16) if precision == "bf16" and keep_scan else None
+    max_norm = max_scan = max_delta = 0.0
+    block = max(1, block_values // max(1, dim))
+    with torch.inference_mode():
+        for shard, offset in zip(shards, offsets):
+            for start in range(0, len(shard), block):
+                rows = shard[start:start + block]
+                g = _as_tensor(rows)
+                g64 = g.double()
+                norms = torch.linalg.vector_norm(g64, dim=1)
+                if not torch.isfinite(norms).all():
+                    bad = int(offset + start + torch.nonzero(~torch.isfinite(norms))[0, 0])
+                    raise DataError(f"gallery row {bad} has a NaN or infinite value: re-embed that image")
+                max_norm = max(max_norm, float(norms.max()))
+                if precision == "bf16":
+                    gb = g.bfloat16()
+                    gb64 = gb.double()
+                    max_scan = max(max_scan, float(torch.linalg.vector_norm(gb64, dim=1).max()))
+                    max_delta = max(max_delta, float(torch.linalg.vector_norm(gb64 - g64, dim=1).max()))
+                    if scan is not None:
+                        scan[offset + start:offset + start + len(gb)] = gb
+                del g, g64
+                if release is None or release:
+                    release_pages(rows)
+    if precision == "fp32":
+        max_scan = max_norm
+    return PreparedGallery(shards, offsets, total, dim, precision, scan, max_norm, max_scan, max_delta)
+
+
+def _bound(q64: torch.Tensor, qscan: torch.Tensor, gal: PreparedGallery, precision: str) -> tuple[torch.Tensor, float]:
+    """Per-query A (float64) and the relative B of the scan error bound ``|a - q.g| <= A + B|a|``."""
+    d = max(1, gal.dim)
+    gamma = d * _U32 / (1 - d * _U32)
+    qn = torch.linalg.vector_norm(q64, dim=1)
+    u = _U[precision]
+    if precision == "bf16":
+        dq = torch.linalg.vector_norm(qscan.double() - q64, dim=1)
+        a = qn * gal.max_delta + dq * gal.max_scan_norm + (gamma + 2 * _U32) * (1 + u) * qn * gal.max_scan_norm
+    else:
+        a = (gamma + 2 * _U32) * qn * gal.max_norm
+    return a * _SAFETY + 2.0 ** -100, u / (1 - u) * _SAFETY
+
+
+def _threshold(t: torch.Tensor, a: torch.Tensor, b: float) -> torch.Tensor:
+    """Lowest scan score that could still belong to the top-k when the k-th best scan score is ``t``:
+    ``lo = t - A - B|t|`` bounds the k-th true score from below, and a row qualifies when
+    ``x + A + B|x| >= lo``. Returned as float32, rounded down."""
+    t = t.double()
+    lo = t - a - b * t.abs()
+    x = lo - a
+    thr = torch.where(x >= 0, x / (1 + b), x / (1 - b))
+    thr = torch.where(torch.isfinite(t), thr, t)  # fewer than k groups seen yet: keep everything
+    thr32 = thr.float()
+    return torch.where(thr32.double() > thr, torch.nextafter(thr32, torch.tensor(-math.inf)), thr32)
+
+
+_INT_VIEW = {torch.bfloat16: torch.int16, torch.float32: torch.int32}
+
+
+def _group_maxima(scores: torch.Tensor, grid: torch.Tensor, lane: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per group (float32): a lower value (a score of the group: its max, or for an all-negative group
+    its min) and an upper bound of its max. The max is taken over the scores' bits as integers, three
+    times faster than a float max; integer order is float order for non-negative floats, any
+    non-negative score beats every negative one, and an all-negative group is bounded above by 0."""
+    if lane == 1:
+        m = scores.float()
+        return m, m
+    bits = grid.view(_INT_VIEW[scores.dtype]).amax(1)
+    lower = bits.view(scores.dtype).float()
+    return lower, torch.where(lower < 0, torch.zeros(()), lower)
+
+
+def _segments(gal: PreparedGallery, block: int, use_scan: bool) -> list[tuple[int, int, int]]:
+    """(shard, start row in shard, width) of each scanned block; widths are multiples of GROUP except a
+    shard's (or the bf16 copy's) last remainder, scanned as its own narrow block."""
+    parts = [(-1, gal.total)] if use_scan else [(i, len(s)) for i, s in enumerate(gal.shards)]
+    out = []
+    for shard, length in parts:
+        for start in range(0, length, block):
+            width = min(block, length - start)
+            main = width // GROUP * GROUP
+            if main:
+                out.append((shard, start, main))
+            if width > main:
+                out.append((shard, start + main, width - main))
+    return out
+
+
+def _scan(queries: np.ndarray, gal: PreparedGallery, k: int, precision: str, max_groups: int | None,
+          query_batch: int, gallery_block: int, release: bool | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One pass of the method over ``queries``; returns (scores, rows, failed) where ``failed`` marks
+    queries the bound could not certify within ``max_groups`` kept groups (their rows are garbage)."""
+    n_q, dim = queries.shape
+    out_s = np.empty((n_q, k), dtype=np.float32)
+    out_i = np.empty((n_q, k), dtype=np.int64)
+    failed_all = np.zeros(n_q, dtype=bool)
+    dtype = _SCAN_DTYPE[precision]
+    q32 = _as_tensor(queries)
+    q64 = q32.double()
+    qscan = q32.to(dtype)
+    bound_a, bound_b = _bound(q64, qscan, gal, precision)
+    use_scan = precision == "bf16" and gal.scan is not None
+    segments = _segments(gal, gallery_block, use_scan)
+    rows_max = min(n_q, query_batch)
+    widest = max((w for *_, w in segments), default=1)
+    buffer = torch.empty(rows_max * widest, dtype=dtype)
+    n_super = SUPER_GROUPS_PER_K * k
+    for qs in range(0, n_q, query_batch):
+        qb = qscan[qs:qs + query_batch]
+        a_b = bound_a[qs:qs + query_batch]
+        rq = len(qb)
+        supers = torch.full((rq, n_super), -math.inf)
+        failed = torch.zeros(rq, dtype=torch.bool)
+        counts = torch.zeros(rq, dtype=torch.int64)
+        pool: list[tuple] = []
+        for step, (shard, start, width) in enumerate(segments):
+            if shard < 0:
+                tile = gal.scan[start:start + width]
+                rows, base = None, start
+            else:
+                rows = gal.shards[shard][start:start + width]
+                tile = _as_tensor(rows)
+                if dtype != torch.float32:
+                    tile = tile.to(dtype)
+                base = int(gal.offsets[shard]) + start
+            scores = buffer[:rq * width].view(rq, width)
+            torch.matmul(qb, tile.T, out=scores)
+            lane = GROUP if width % GROUP == 0 else 1
+            groups = width // lane
+            grid = scores.view(rq, lane, groups)
+            lower, upper = _group_maxima(scores, grid, lane)
+            # 8k super-groups (group index mod 8k, across all blocks): the k-th largest of their maxima
+            # is the score of k distinct rows, so a lower bound on t_k, the k-th best scan score; it
+            # tightens as blocks go by, and costs a top-k over 8k values, not over the scores. It is
+            # refreshed on blocks 0, 1, 3, 7, 15 and every 16th (a stale bound is still a bound).
+            full = groups // n_super * n_super
+            if full:
+                torch.maximum(supers, lower[:, :full].view(rq, groups // n_super, n_super).amax(1), out=supers)
+            if groups > full:
+                torch.maximum(supers[:, :groups - full], lower[:, full:], out=supers[:, :groups - full])
+            if (step & (step + 1)) == 0 or step % 16 == 15:
+                thr = _threshold(torch.topk(supers, k, dim=1, sorted=False).values.min(1).values, a_b, bound_b)
+            keep = upper >= thr[:, None]
+            qi, gj = keep.nonzero(as_tuple=True)
+            if max_groups is not None and len(qi):
+                counts += torch.bincount(qi, minlength=rq)
+                over = counts > max_groups
+                if over.any():
+                    failed |= over
+                    ok = ~failed[qi]
+                    qi, gj = qi[ok], gj[ok]
+            if len(qi):  # kept: the group's scan scores, its first row and column stride, its max bounds
+                pool.append((qi, grid[qi, :, gj].float(), base + gj, groups, lower[qi, gj], upper[qi, gj]))
+            del tile, scores
+            if rows is not None and (release is None or release):
+                release_pages(rows)
+        s, i = _finish(queries[qs:qs + rq], gal, k, a_b, bound_b, failed, pool, release)
+        out_s[qs:qs + rq] = s
+        out_i[qs:qs + rq] = i
+        failed_all[qs:qs + rq] = failed.numpy()
+    return out_s, out_i, failed_all
+
+
+def _kth_largest(owner: torch.Tensor, values: torch.Tensor, n: int, k: int) -> torch.Tensor:
+    """Per owner (0..n-1), the k-th largest of its ``values`` (-inf where it has fewer than k)."""
+    if not len(owner):
+        return torch.full((n,), -math.inf)
+    order = torch.argsort(owner, stable=True)
+    owner, values = owner[order], values[order]
+    per = torch.bincount(owner, minlength=n)
+    slot = torch.arange(len(owner)) - (torch.cumsum(per, 0) - per)[owner]
+    padded = torch.full((n, max(int(per.max()), k)), -math.inf)
+    padded[owner, slot] = values
+    return torch.topk(padded, k, dim=1, sorted=False).values.min(1).values
+
+
+def _finish(queries: np.ndarray, gal: PreparedGallery, k: int, a_b: torch.Tensor, b: float,
+            failed: torch.Tensor, pool: list[tuple], release: bool | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Certified candidates of one query batch from its kept groups, re-scored exactly, best k.
+
+    The k-th largest kept group maximum is a lower bound of t_k (k groups, k distinct rows) and, the
+    top rows lying in distinct groups as a rule, nearly t_k itself: its threshold prunes the groups,
+    then the rows of the surviving groups."""
+    rq = len(queries)
+    out_s = np.zeros((rq, k), dtype=np.float32)
+    out_i = np.zeros((rq, k), dtype=np.int64)
+    if not pool:
+        return out_s, out_i
+    pq, lower = torch.cat([e[0] for e in pool]), torch.cat([e[4] for e in pool])
+    ok = ~failed[pq]
+    thr = _threshold(_kth_largest(pq[ok], lower[ok], rq, k), a_b, b)
+    cand_q, cand_r = [], []
+    for qi, vals, first, groups, _, upper in pool:
+        live = (upper >= thr[qi]) & ~failed[qi]
+        qi, vals, first = qi[live], vals[live], first[live]
+        p, lane = (vals >= thr[qi][:, None]).nonzero(as_tuple=True)
+        cand_q.append(qi[p])
+        cand_r.append(first[p] + lane * groups)  # the strided group layout of the scanned block
+    cq, cand = torch.cat(cand_q).numpy(), torch.cat(cand_r).numpy()
+    scores = _rescore(queries, gal, cq, cand, release)
+    done, pick = _select(cq, cand, scores, rq, k)
+    out_s[done] = scores[pick]
+    out_i[done] = cand[pick]
+    return out_s, out_i
+
+
+def _rescore(queries: np.ndarray, gal: PreparedGallery, cq: np.ndarray, rows: np.ndarray,
+             release: bool | None = None) -> np.ndarray:
+    """float32 of the float64 dot product of each (query, row) pair, computed the same way for every
+    pair (equal rows give equal scores)."""
+    scores = np.empty(len(rows), dtype=np.float32)
+    step = 1 << 16
+    for s in range(0, len(rows), step):
+        v = gal.rows(rows[s:s + step], release)
+        scores[s:s + step] = np.einsum("ij,ij->i", v, queries[cq[s:s + step]], dtype=np.float64, casting="safe")
+    return scores
+
+
+def _select(cq: np.ndarray, rows: np.ndarray, scores: np.ndarray, n_q: int, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """The queries with candidates and the positions of their best k (score descending, equal scores the
+    higher row first); a certified query always has at least k candidates."""
+    order = np.lexsort((-rows, -scores, cq))
+    per = np.bincount(cq, minlength=n_q)
+    first = np.cumsum(per) - per
+    done = np.nonzero(per >= k)[0]
+    return done, order[first[done][:, None] + np.arange(k)[None, :]]
+
+
+def exact_search(queries: np.ndarray, gallery: np.ndarray | Sequence[np.ndarray] | PreparedGallery, k: int,
+                 query_batch: int | None = None, gallery_block: int | None = None,
+                 release: bool | None = None, precision: Precision = "auto",
+                 max_candidates: int | None = None, stats: dict | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Top-k inner products of ``queries`` against ``gallery`` (a matrix, a list of shards, or
+    ``prepare_gallery``'s result), the same as fp32 brute force whatever the scan precision.
+
+    Args: ``k`` (clipped to the gallery size); ``query_batch`` / ``gallery_block``: tile sizes;
+    ``release`` (default: on) returns the pages of memory-mapped blocks after use; ``precision``:
+    ``auto`` | ``bf16`` | ``fp32`` scan; ``max_candidates``: groups of ``GROUP`` rows a query may keep
+    in the bf16 scan before it falls back to fp32; ``stats``: a dict that receives how many queries
+    fell back (``fallback_fp32``, ``fallback_alone``) and the precision used.
+    Returns (scores, indices), each (n_queries, k), best first, equal scores the higher row first;
+    indices count rows across the shards in order. Example::
+
+        scores, rows = exact_search(text_vectors, image_vectors, 10)
     """
     query_batch = query_batch or DEFAULT_QUERY_BATCH
-    gallery_block = gallery_block or DEFAULT_GALLERY_BLOCK
-    shards = [gallery] if isinstance(gallery, np.ndarray) else list(gallery)
-    total = sum(len(s) for s in shards)
+    gallery_block = max(1, gallery_block or DEFAULT_GALLERY_BLOCK)
+    max_groups = DEFAULT_MAX_CANDIDATES if max_candidates is None else max_candidates
     queries = np.asarray(queries, dtype=np.float32)
     if queries.ndim == 1:
         queries = queries[None, :]
+    prepared = isinstance(gallery, PreparedGallery)
+    shards = gallery.shards if prepared else ([gallery] if isinstance(gallery, np.ndarray) else list(gallery))
+    total = sum(len(s) for s in shards)
     dims = {s.shape[1] for s in shards if s.ndim == 2 and len(s)}
     if dims and dims != {queries.shape[1]}:
         raise ValueError(f"queries have {queries.shape[1]} dimensions but the gallery has {sorted(dims)}: "
                          "were they embedded by the same encoder?")
-    q = _as_tensor(queries)
     k = min(k, total)
-    out_scores = np.empty((len(q), k), dtype=np.float32)
-    out_index = np.empty((len(q), k), dtype=np.int64)
-    if k == 0 or len(q) == 0:
-        return out_scores, out_index
-    # One query batch against all blocks, then the next batch: a gallery larger than memory is read
-    # once per query batch, so the query batch is as large as the score matrix allows. A small batch
-    # (one query) scans longer blocks: the same score-matrix size in far fewer calls.
-    dim = queries.shape[1] if queries.ndim == 2 else 1
-    wide = query_batch * gallery_block // max(1, min(len(q), query_batch))
+    if k == 0 or len(queries) == 0:
+        return np.empty((len(queries), k), dtype=np.float32), np.empty((len(queries), k), dtype=np.int64)
+    if not np.isfinite(queries).all():
+        raise DataError("a query vector has a NaN or infinite value: check the encoder's input")
+    precision = gallery.precision if prepared and precision == "auto" else resolve_precision(precision)
+    gal = gallery if prepared and (gallery.precision == precision or precision == "fp32") else \
+        prepare_gallery(shards, precision, keep_scan=False, release=release)
+    # A small batch (one query) scans longer blocks: the same score-tile size in far fewer calls.
+    dim = queries.shape[1]
+    wide = query_batch * gallery_block // max(1, min(len(queries), query_batch))
     gallery_block = max(gallery_block, min(wide, MAX_BLOCK_BYTES // (4 * max(1, dim))))
-    spans = [(shard, offset, start)
-             for shard, offset in zip(shards, np.cumsum([0] + [len(s) for s in shards[:-1]]))
-             for start in range(0, len(shard), gallery_block)]
-    longest = max((min(gallery_block, len(shard)) for shard in shards if len(shard)), default=1)
-    n_blocks = len(spans)
-    rows_max = min(len(q), query_batch)
-    # Every buffer is allocated once per call: a fresh score matrix per block fragments the C heap
-    # (freed blocks of slightly different sizes are not reused) and resident memory would grow with
-    # the number of blocks instead of staying at one score matrix.
-    score_buffer = torch.empty(rows_max * longest, dtype=torch.float32)
-    keep_s = torch.empty((rows_max, n_blocks * k), dtype=torch.float32)
-    keep_i = torch.empty((rows_max, n_blocks * k), dtype=torch.int64)
-    small = len(q) * total * max(1, dim) < SINGLE_THREAD_MACS
-    with torch.inference_mode(), _threads(1 if small else None):
-        for qs in range(0, len(q), query_batch):
-            qb = q[qs:qs + query_batch]
-            rows_q = len(qb)
-            width = 0
-            for shard, offset, start in spans:
-                rows = shard[start:start + gallery_block]
-                block = _as_tensor(rows)
-                scores = score_buffer[:rows_q * len(block)].view(rows_q, len(block))
-                torch.matmul(qb, block.T, out=scores)
-                take = min(k, len(block))
-                s, i = torch.topk(scores, take, dim=1, largest=True, sorted=False)
-                keep_s[:rows_q, width:width + take] = s
-                keep_i[:rows_q, width:width + take] = i
-                keep_i[:rows_q, width:width + take] += int(offset + start)
-                width += take
-                del block, scores, s, i
-                if release is None or release:
-                    release_pages(rows)
-            best_s, pos = topk_rows(keep_s[:rows_q, :width], k)
-            best_i = torch.gather(keep_i[:rows_q, :width], 1, pos)
-            out_scores[qs:qs + rows_q] = best_s.numpy()
-            out_index[qs:qs + rows_q] = best_i.numpy()
-    return out_scores, out_index
+    small = len(queries) * total * max(1, dim) < SINGLE_THREAD_MACS
+    info = {"precision": precision, "fallback_fp32": 0, "fallback_alone": 0}
+    with torch.inference_mode(), _threads(1 if small else None), _fp32_matmul():
+        scores, rows, failed = _scan(queries, gal, k, precision, max_groups, query_batch, gallery_block, release)
+        if precision == "bf16" and failed.any():
+            info["fallback_fp32"] = int(failed.sum())
+            redo = np.nonzero(failed)[0]
+            s, r, f = _scan(queries[redo], gal, k, "fp32", max_groups, query_batch, gallery_block, release)
+            scores[redo], rows[redo] = s, r
+            failed[:] = False
+            failed[redo] = f
+        if failed.any():  # still uncertified (bulk ties): alone, no cap, so memory stays one query's pool
+            info["fallback_alone"] = int(failed.sum())
+            for q in np.nonzero(failed)[0]:
+                s, r, _ = _scan(queries[q:q + 1], gal, k, "fp32", None, 1, gallery_block, release)
+                scores[q], rows[q] = s[0], r[0]
+    if stats is not None:
+        stats.update(info)
+    return scores, rows
 
 
 def working_memory_bytes(n_queries: int, k: int, n_blocks: int, query_batch: int | None = None,
                          gallery_block: int | None = None) -> int:
-    """Bytes of scratch memory ``exact_search`` needs beyond its inputs and outputs: one score matrix
-    plus the per-block survivors (a statement of the bound, used by the docs and the benchmark).
-    A memory-mapped gallery adds at most one block of resident pages (``MAX_BLOCK_BYTES``)."""
+    """Bytes of scratch memory ``exact_search`` needs beyond its inputs and outputs: one fp32 score
+    tile plus the kept groups (at most ``DEFAULT_MAX_CANDIDATES`` of ``GROUP`` scores per query and
+    the running top-k per block); used by the docs and the benchmark. A memory-mapped gallery adds at
+    most one block of resident pages (``MAX_BLOCK_BYTES``); the bf16 copy adds 2 bytes per value."""
     qb = min(n_queries, query_batch or DEFAULT_QUERY_BATCH)
     block = gallery_block or DEFAULT_GALLERY_BLOCK
-    return 4 * qb * block + 12 * qb * k * n_blocks
+    return 4 * qb * block + 12 * qb * k * n_blocks + 12 * qb * DEFAULT_MAX_CANDIDATES * GROUP // 8
 
 
-@INDEXES.register("exact", "exact cosine search (blocked matrix product + top-k); query_batch, gallery_block")
+class ExactOptions(Options):
+    """Options of ``exact`` (None: the tuned defaults)."""
+
+    query_batch: int | None = Field(None, ge=1)
+    gallery_block: int | None = Field(None, ge=1)
+    release_pages: bool | None = None
+    precision: Precision = "auto"
+
+
+@INDEXES.register("exact", "exact cosine search (bf16/fp32 scan, certified, re-scored exactly); "
+                  "precision, query_batch, gallery_block", options=ExactOptions, argument=None)
 class ExactIndex(VectorIndex):
-    """Exact search over one matrix or a list of (memory-mapped) shards; nothing is copied at build."""
+    """Exact search over one matrix or a list of (memory-mapped) shards.
+
+    ``precision``: ``auto`` (bf16 where the CPU has native bf16, else fp32) | ``bf16`` | ``fp32``; the
+    results are the same, only the speed differs. ``query_batch`` / ``gallery_block``: tile sizes;
+    ``release_pages``: hand back a memory-mapped block's pages after it is scanned (default on).
+    ``build`` keeps the bf16 copy of the gallery (2 bytes per value) beside the fp32 rows, which are
+    not copied. Example: ``index = ExactIndex(precision="fp32"); index.build(vectors); index.search(q, 10)``.
+    """
 
     name = "exact"
 
     def __init__(self, query_batch: int | None = None, gallery_block: int | None = None,
-                 release_pages: bool | None = None) -> None:
+                 release_pages: bool | None = None, precision: Precision = "auto") -> None:
         self.query_batch = query_batch
         self.gallery_block = gallery_block
         self.release_pages = release_pages
-        self._shards: list[np.ndarray] = []
+        self.precision = resolve_precision(precision)
+        self.requested_precision = precision
+        self._gallery: PreparedGallery | None = None
+        self.last_stats: dict = {}
 
     def build(self, vectors: np.ndarray | Sequence[np.ndarray]) -> None:
-        self._shards = [vectors] if isinstance(vectors, np.ndarray) else list(vectors)
+        self._gallery = prepare_gallery(vectors, self.precision, release=self.release_pages)
 
     @property
     def size(self) -> int:
-        return sum(len(s) for s in self._shards)
+        return 0 if self._gallery is None else self._gallery.total
 
     def search(self, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
-        return exact_search(queries, self._shards, k, self.query_batch, self.gallery_block, self.release_pages)
+        gallery = self._gallery if self._gallery is not None else prepare_gallery([], self.precision)
+        self.last_stats = {}
+        return exact_search(queries, gallery, k, self.query_batch, self.gallery_block, self.release_pages,
+                            self.precision, stats=self.last_stats)
 
     def describe(self) -> dict:
         return {"name": self.name, "size": self.size, "query_batch": self.query_batch or DEFAULT_QUERY_BATCH,
-                "gallery_block": self.gallery_block or DEFAULT_GALLERY_BLOCK}
+                "gallery_block": self.gallery_block or DEFAULT_GALLERY_BLOCK, "precision": self.precision}

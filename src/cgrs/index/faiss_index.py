@@ -13,7 +13,9 @@ import math
 from pathlib import Path
 
 import numpy as np
+from pydantic import Field
 
+from ..registry import Options
 from .base import INDEXES, VectorIndex
 
 ADD_CHUNK = 65_536
@@ -77,7 +79,28 @@ class _FaissIndex(VectorIndex):
         """Recover the build-time parameters of an index read from disk."""
 
 
-@INDEXES.register("faiss-flat", "FAISS IndexFlatIP (exact)")
+class FaissFlatOptions(Options):
+    """``faiss-flat`` has no options."""
+
+
+class FaissHNSWOptions(Options):
+    """Options of ``faiss-hnsw`` (None: chosen from the gallery size, ``hnsw_params``)."""
+
+    m: int | None = Field(None, ge=2)
+    ef_construction: int | None = Field(None, ge=1)
+    ef_search: int | None = Field(None, ge=1)
+
+
+class FaissIVFOptions(Options):
+    """Options of ``faiss-ivf`` (None: chosen from the gallery size, ``ivf_params``)."""
+
+    nlist: int | None = Field(None, ge=1)
+    nprobe: int | None = Field(None, ge=1)
+    train_size: int | None = Field(None, ge=1)
+    seed: int = 1234
+
+
+@INDEXES.register("faiss-flat", "FAISS IndexFlatIP (exact)", options=FaissFlatOptions, argument=None)
 class FaissFlat(_FaissIndex):
     name = "faiss-flat"
     persistent = False  # building is a copy; nothing to save
@@ -99,7 +122,8 @@ def hnsw_params(n: int) -> dict:
     return {"m": 16, "ef_construction": 48, "ef_search": 384}
 
 
-@INDEXES.register("faiss-hnsw", "FAISS HNSW (approximate); m, ef_construction, ef_search (default from the gallery size)")
+@INDEXES.register("faiss-hnsw", "FAISS HNSW (approximate); m, ef_construction, ef_search (default from the gallery size)",
+                  options=FaissHNSWOptions, argument=None)
 class FaissHNSW(_FaissIndex):
     name = "faiss-hnsw"
 
@@ -171,7 +195,8 @@ def default_nprobe(nlist: int, n: int | None = None) -> int:
 MIN_SCAN = 4096
 
 
-@INDEXES.register("faiss-ivf", "FAISS IVF-Flat (approximate); nlist, nprobe (default from the gallery size)")
+@INDEXES.register("faiss-ivf", "FAISS IVF-Flat (approximate); nlist, nprobe (default from the gallery size)",
+                  options=FaissIVFOptions, argument=None)
 class FaissIVF(_FaissIndex):
     name = "faiss-ivf"
 

@@ -35,12 +35,19 @@ class RecallReport:
 
 
 def recall_at_k(found: np.ndarray, truth: np.ndarray, k: int) -> float:
-    """Mean |found[q, :k] & truth[q, :k]| / k (rows are result lists; -1 entries never match)."""
+    """Mean |found[q, :k] & truth[q, :k]| / k (rows are result lists; -1 entries never match).
+
+    faiss' ``knn_intersection_measure`` on the first k columns. ``recall_at_k(I, I_exact, 10)`` -> 0.97.
+    """
+    from faiss.contrib.evaluation import knn_intersection_measure
+
     if len(truth) == 0:
         return 1.0
-    k = min(k, truth.shape[1])
-    hits = [len(set(f[:k].tolist()) & set(t[:k].tolist()) - {-1}) for f, t in zip(found, truth)]
-    return float(np.mean(hits) / k) if k else 1.0
+    k = min(k, np.shape(truth)[1])
+    if not k:
+        return 1.0
+    found, truth = np.asarray(found)[:, :k], np.asarray(truth)[:, :k]
+    return float(knn_intersection_measure(np.where(found < 0, -2, found), truth))   # -1 padding matches nothing
 
 
 def sample_queries(vectors: np.ndarray, n: int = 1000, seed: int = 0) -> np.ndarray:

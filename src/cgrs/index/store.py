@@ -69,16 +69,33 @@ def _write_atomic(path: Path, write: Callable[[object], None]) -> None:
 
 
 class EmbeddingStore:
+    """The vectors of one encoder under ``root``.
+
+    Args:
+        root: the embeddings folder of a cache (``PipelineConfig.embedding_dir``).
+        encoder_id: the encoder's id; its vectors live in their own sub-folder.
+        read_only: open without writing anything (a prebuilt cache on a read-only disk); None: read-only
+            exactly when the folder cannot be written. A read-only store serves what it holds and refuses,
+            before any work, to compute vectors it lacks.
+
+    Example:
+        >>> store = EmbeddingStore(".cgrs-cache/embeddings", "lite-0123")  # doctest: +SKIP
+        >>> store.missing(["<content hash>"])  # doctest: +SKIP
+    """
+
     def __init__(self, root: str | Path, encoder_id: str, shard_rows: int = DEFAULT_SHARD_ROWS,
-                 flush_s: float = DEFAULT_FLUSH_S, mmap_min_bytes: int | None = None) -> None:
+                 flush_s: float = DEFAULT_FLUSH_S, mmap_min_bytes: int | None = None,
+                 read_only: bool | None = None) -> None:
         self.encoder_id = encoder_id
         self.dir = Path(root) / encoder_slug(encoder_id)
-        self.dir.mkdir(parents=True, exist_ok=True)
+        if read_only is None:
+            read_only = not _writable_folder(self.dir)
+        self.read_only = read_only
         self.shard_rows = shard_rows
         self.flush_s = flush_s
         self.mmap_min_bytes = mmap_min_bytes
         meta = self.dir / "encoder.json"
-        if not meta.exists():
+        if not read_only and not meta.exists():
             meta.write_text(json.dumps({"encoder_id": encoder_id}) + "\n")
         # key -> shard number << 32 | row (one int per key, not a tuple: stores of millions)
         self._where: dict[str, int] = {}
@@ -89,9 +106,14 @@ class EmbeddingStore:
         self._rescan()
 
     # -- reading ------------------------------------------------------------------------------------
+    def _refuse_writes(self, count: int) -> None:
+        if self.read_only and count:
+            raise DataError(f"embedding store {self.dir} is read-only and lacks {count} vector(s) of this gallery; "
+                            "embed them into a writable cache first (cgrs index --cache-dir ...)")
+
     def _rescan(self) -> None:
         found = []
-        for keys_file in self.dir.glob("shard-*.keys"):
+        for keys_file in self.dir.glob("shard-*.keys") if self.dir.is_dir() else ():
             match = _SHARD_NAME.match(keys_file.stem)
             if match and keys_file.with_suffix(".npy").exists():
                 found.append((int(match.group(1)), keys_file.name, keys_file))
@@ -184,14 +206,18 @@ class EmbeddingStore:
     def assemble(self, keys: Sequence[str]) -> np.ndarray:
         """Write (once) and memory-map ``galleries/<fingerprint>.npy``, the gallery-ordered matrix."""
         folder = self.dir / "galleries"
-        folder.mkdir(exist_ok=True)
+        if not self.read_only:
+            folder.mkdir(exist_ok=True)
         path = folder / f"{gallery_fingerprint(keys)}.npy"
         dim = self.dim or 0
         if path.exists():
             matrix = np.load(path, mmap_mode="r")
             if matrix.shape == (len(keys), dim):
-                os.utime(path)
+                with contextlib.suppress(OSError):
+                    os.utime(path)
                 return matrix
+        if self.read_only:  # nowhere to assemble it: gathered in memory
+            return self.get(keys)
         locations = self._locations(keys)
 
         def write(handle) -> None:
@@ -222,6 +248,7 @@ class EmbeddingStore:
         fresh = [i for i, k in enumerate(keys) if k not in self._where and not (k in seen or seen.add(k))]
         if not fresh:
             return 0
+        self._refuse_writes(len(fresh))
         keys = [keys[i] for i in fresh]
         vectors = np.ascontiguousarray(np.asarray(vectors, dtype=np.float32)[fresh])
         if vectors.ndim != 2 or len(vectors) != len(keys):
@@ -255,6 +282,7 @@ class EmbeddingStore:
         ``compute`` gets positions into ``keys``. Returns how many vectors were computed.
         """
         todo = self.pending_positions(keys)
+        self._refuse_writes(len(todo))
         with self.writer() as writer:
             for start in range(0, len(todo), batch):
                 positions = todo[start:start + batch]
@@ -296,6 +324,16 @@ class EmbeddingStore:
                 with contextlib.suppress(OSError):
                     file.unlink()
         return len(small)
+
+
+def _writable_folder(folder: Path) -> bool:
+    """Create ``folder`` if missing; whether files can be written in it (False on a read-only disk,
+    a folder without write permission, or a place such as /proc)."""
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError:
+        return False
+    return os.access(folder, os.W_OK)
 
 
 class ShardWriter:

@@ -2,6 +2,14 @@
 
 A query is a hit at K when any of its relevant items is among its first K results. Queries with
 no relevant item are left out of the mean (and counted in ``skipped``).
+
+Tie order (stated, deterministic): equal scores rank the **higher index first**. This is the order
+of the official GeoText-1652 and X-VLM ``itm_eval`` (``np.argsort(score)[::-1]``) read with a stable
+sort: ascending with ties by index, then reversed. (numpy's default ``argsort`` is not stable, and on
+machines where it dispatches to a SIMD sort its tie order varies, so the literal official line is
+not reproducible on ties; cgrs pins the stable reading.) ``rank_order`` ranks a score matrix this
+way and ``candidate_order`` re-sorts candidate lists, breaking ties by the higher gallery row, so a
+list cut at any depth ranks its items the same as the full list.
 """
 
 from __future__ import annotations
@@ -15,6 +23,71 @@ from typing import Sequence
 import numpy as np
 
 DEFAULT_KS = (1, 5, 10)
+
+
+def _descending_key(scores: np.ndarray) -> np.ndarray:
+    """Scores negated for an ascending sort, NaN mapped to +inf (a NaN score ranks last)."""
+    key = -np.asarray(scores, dtype=np.float64)
+    key[np.isnan(key)] = np.inf
+    return key
+
+
+def rank_order(scores: np.ndarray | Sequence[float], axis: int = -1, k: int | None = None) -> np.ndarray:
+    """Indices along ``axis`` best first; equal scores: the higher index first (the official order).
+
+    Args:
+        scores: an array of scores, higher is better (NaN ranks last).
+        axis: the axis to rank along (the items).
+        k: keep only the first ``k`` of each ranking (exactly the first ``k`` of the full order,
+            ties at the cut included); ``None`` keeps all.
+
+    Returns:
+        int64 indices, shaped like ``scores`` with ``axis`` of length ``min(k, n)``.
+
+    Example:
+        >>> rank_order([0.5, 0.9, 0.5, 0.1]).tolist()
+        [1, 2, 0, 3]
+    """
+    key = np.moveaxis(_descending_key(np.asarray(scores)), axis, -1)
+    n = key.shape[-1]
+    kk = n if k is None else max(0, min(int(k), n))
+    if kk == n or kk * 8 >= n:   # a full sort is as cheap as partitioning here
+        index = np.broadcast_to(np.arange(n), key.shape)
+        order = np.lexsort((-index, key), axis=-1)[..., :kk]
+        return np.moveaxis(order.astype(np.int64), -1, axis)
+    flat = key.reshape(-1, n)
+    out = np.empty((len(flat), kk), dtype=np.int64)
+    if kk:
+        part = np.argpartition(flat, kk - 1, axis=1)[:, :kk]
+        values = np.take_along_axis(flat, part, axis=1)
+        out[:] = np.take_along_axis(part, np.lexsort((-part, values), axis=1), axis=1)
+        cut = values.max(axis=1, keepdims=True)
+        # where items outside the partition tie with the cut, all of them compete for the last places
+        for r in np.flatnonzero((flat <= cut).sum(axis=1) > kk):
+            pool = np.flatnonzero(flat[r] <= cut[r])
+            out[r] = pool[np.lexsort((-pool, flat[r, pool]))][:kk]
+    return np.moveaxis(out.reshape(*key.shape[:-1], kk), -1, axis)
+
+
+def candidate_order(scores: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """Positions that sort each candidate list best first; equal scores: the higher gallery row first.
+
+    Args:
+        scores: (queries x candidates) scores, higher is better (NaN ranks last).
+        rows: the gallery row of each candidate, same shape; the tie-break, so a list re-sorted this
+            way agrees with ``rank_order`` over the full gallery whatever order the candidates came in.
+
+    Returns:
+        int64 positions along the last axis: ``np.take_along_axis(rows, order, axis=-1)`` is the ranking.
+
+    Example:
+        >>> candidate_order(np.array([[0.5, 0.9, 0.5]]), np.array([[3, 7, 8]])).tolist()
+        [[1, 2, 0]]
+    """
+    scores, rows = np.asarray(scores), np.asarray(rows)
+    if scores.shape != rows.shape:
+        raise ValueError(f"scores {scores.shape} and rows {rows.shape} differ in shape")
+    return np.lexsort((-rows.astype(np.int64), _descending_key(scores)), axis=-1).astype(np.int64)
 
 
 def first_hit_ranks(ranked: np.ndarray | Sequence[Sequence[int]], relevant: Sequence[Sequence[int]]) -> np.ndarray:
@@ -62,17 +135,13 @@ def recall_from_scores(scores: np.ndarray, relevant: Sequence[Sequence[int]], ks
                        chunk: int = 1024) -> RecallResult:
     """Recall@K from a full score matrix (queries x items), ranking in chunks of rows.
 
-    Equal to ranking the whole matrix at once; only max(ks) columns per row are kept.
+    Equal to ranking the whole matrix at once; only max(ks) columns per row are kept. Ties follow
+    ``rank_order`` (higher item number first, as the official ``itm_eval``).
     """
     kmax = min(max(ks), scores.shape[1])
     ranked = np.empty((scores.shape[0], kmax), dtype=np.int64)
     for start in range(0, scores.shape[0], chunk):
-        block = scores[start:start + chunk]
-        part = np.argpartition(-block, kmax - 1, axis=1)[:, :kmax] if kmax < block.shape[1] else np.tile(np.arange(block.shape[1]), (len(block), 1))
-        order = np.take_along_axis(block, part, axis=1)
-        # stable tie-break on item number so results do not depend on the chunking
-        idx = np.lexsort((part, -order), axis=1)
-        ranked[start:start + chunk] = np.take_along_axis(part, idx, axis=1)
+        ranked[start:start + chunk] = rank_order(scores[start:start + chunk], axis=1, k=kmax)
     return recall_at_k(ranked, relevant, ks)
 
 

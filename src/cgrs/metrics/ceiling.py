@@ -1,21 +1,30 @@
-"""The ceiling that duplicate captions put on the ``strict`` protocol.
+"""The maximum that duplicate captions leave reachable under the ``strict`` protocol.
 
-Under ``strict`` only the query's own image counts, but when m gallery images carry the same
-(normalised) caption, the query text cannot tell them apart: the best any system can do is rank
-those m images first in some order, which finds the own image within the top K with probability
-min(1, K / m). The ceiling is that probability averaged over the queries (percent), text-to-image.
+Under ``strict`` only the query's own image counts, but a query text cannot tell apart the images
+whose captions hold the same (normalised) sentence: every query with that sentence gets the same
+ranking. The best system therefore ranks, for each distinct sentence, the images with the most
+copies of it first, and the maximum achievable Recall@K is
+
+    sum over sentences of (the K largest per-image copy counts) / number of queries.
+
+Example: image A with captions [s, s, s, a1, a2] and B with [s, b1, b2, b3, b4]: ranking A first
+for ``s`` finds 3 of its 4 queries at K = 1, so R@1 <= (3 + 6) / 10 = 90 (an expectation under a
+random order of A and B would say 80, which a system can beat: it is not a bound).
 
 Image-to-text, an image is found at K when one of its own caption copies is among the first K
-texts; identical texts score the same, so the best a system can do is to put first the group of
-copies of the own caption that is rarest: with m copies of which o are the image's own, the chance
-that one of the first K of them (random order) is its own is 1 - C(m - o, K) / C(m, K).
+texts. Identical texts score the same, and equal scores rank the higher query number first (the
+stated tie order of ``cgrs.metrics``), so the best a system can do for an image is to put first the
+group of copies of one of its own sentences, and within that group the copies come in descending
+query number: the image is found at K when, for some own sentence, fewer than K copies of other
+images come after its last own copy in query order.
 """
 
 from __future__ import annotations
 
-from collections import defaultdict
-from math import comb
+from collections import Counter, defaultdict
 from typing import Sequence
+
+import numpy as np
 
 from ..data.dataset import Dataset
 from ..data.readers import normalize_sentence
@@ -33,38 +42,86 @@ def _caption_groups(dataset: Dataset) -> dict[str, list[int]]:
     return groups
 
 
-def strict_ceiling(dataset: Dataset, ks: Sequence[int] = DEFAULT_KS, direction: str = "t2i") -> dict[int, float]:
-    """Best reachable Recall@K (percent) under ``strict`` given duplicate captions: K -> percent.
+def ceiling_shares(dataset: Dataset, k: int) -> np.ndarray:
+    """Each query's share of the maximum strict text-to-image hits at K (NaN: own image not in the gallery).
 
-    ``direction`` is ``t2i`` (text-to-image, the default) or ``i2t``.
+    For a sentence, images with more copies than the K-th largest count are found for sure (1.0);
+    the images tied at the K-th count share the places left evenly (the mean over the best systems).
+    The shares of a sentence's queries sum to its K largest copy counts, so the mean over queries is
+    ``strict_ceiling(dataset, (k,))[k] / 100``; per-class means of the shares are therefore exact too.
+
+    Example:
+        >>> ceiling_shares(dataset, 1).mean() * 100   # the maximum achievable R@1
     """
-    groups = _caption_groups(dataset)
     gallery = set(dataset.image_index)
+    share = np.full(len(dataset.queries), np.nan)
+    for qs in _caption_groups(dataset).values():
+        sources = [dataset.queries[q].source_image for q in qs]
+        counts = Counter(s for s in sources if s in gallery)
+        if not counts:
+            continue
+        ordered = sorted(counts.values(), reverse=True)
+        if k >= len(ordered):
+            image_share = {image: 1.0 for image in counts}
+        else:
+            cut = ordered[k - 1]
+            above = sum(1 for c in ordered if c > cut)
+            tied = sum(1 for c in ordered if c == cut)
+            image_share = {image: 1.0 if c > cut else (k - above) / tied if c == cut else 0.0
+                           for image, c in counts.items()}
+        for q, source in zip(qs, sources):
+            if source in gallery:
+                share[q] = image_share[source]
+    return share
+
+
+def _t2i_maximum(dataset: Dataset, ks: Sequence[int]) -> dict[int, float]:
+    gallery = set(dataset.image_index)
+    counts_per_sentence = []
+    n = 0
+    for qs in _caption_groups(dataset).values():
+        counts = Counter(dataset.queries[q].source_image for q in qs
+                         if dataset.queries[q].source_image in gallery)
+        counts_per_sentence.append(sorted(counts.values(), reverse=True))
+        n += sum(counts.values())
+    if not n:
+        return {int(k): 0.0 for k in ks}
+    return {int(k): 100.0 * sum(sum(c[:k]) for c in counts_per_sentence) / n for k in ks}
+
+
+def _i2t_maximum(dataset: Dataset, ks: Sequence[int]) -> dict[int, float]:
+    groups = _caption_groups(dataset)
+    # best[image]: fewest other-image copies ranked before the image's first own copy, over its sentences
+    best: dict[str, int] = {}
+    for qs in groups.values():
+        seen: set[str] = set()
+        for position, q in enumerate(sorted(qs, reverse=True)):   # the tie order: higher query number first
+            source = dataset.queries[q].source_image
+            if source not in seen:                                   # the image's first own copy here
+                seen.add(source)
+                best[source] = min(best.get(source, position), position)
+    images = [image.image_id for image in dataset.images if image.image_id in best]
+    if not images:
+        return {int(k): 0.0 for k in ks}
+    return {int(k): 100.0 * sum(best[i] < k for i in images) / len(images) for k in ks}
+
+
+def strict_ceiling(dataset: Dataset, ks: Sequence[int] = DEFAULT_KS, direction: str = "t2i") -> dict[int, float]:
+    """Maximum achievable Recall@K (percent) under ``strict`` given duplicate captions: K -> percent.
+
+    Args:
+        dataset: a dataset whose queries carry ``source_image`` (a captions JSONL does).
+        ks: the K of Recall@K.
+        direction: ``t2i`` (text-to-image, the default) or ``i2t``.
+
+    Returns:
+        ``{K: percent}``, the best any system can score (see the module docstring).
+
+    Example:
+        >>> strict_ceiling(read_captions_jsonl(folder, split="val"))   # UCM val: {1: 40.0, 5: 89.81, 10: 100.0}
+    """
     if direction == "t2i":
-        images_of = {text: {dataset.queries[q].source_image for q in qs} & gallery for text, qs in groups.items()}
-        sizes = [len(images_of[normalize_sentence(query.text)]) for query in dataset.queries
-                 if query.source_image in gallery]
-        if not sizes:
-            return {int(k): 0.0 for k in ks}
-        return {int(k): 100.0 * sum(min(1.0, k / m) for m in sizes) / len(sizes) for k in ks}
+        return _t2i_maximum(dataset, ks)
     if direction == "i2t":
-        own: dict[str, list[str]] = defaultdict(list)
-        for query in dataset.queries:
-            own[query.source_image].append(normalize_sentence(query.text))
-        copies = {text: len(qs) for text, qs in groups.items()}
-        images = [image.image_id for image in dataset.images if own.get(image.image_id)]
-        if not images:
-            return {int(k): 0.0 for k in ks}
-        out = {}
-        for k in ks:
-            total = 0.0
-            for image_id in images:
-                texts = own[image_id]
-                best = 0.0
-                for text in set(texts):
-                    m, o = copies[text], texts.count(text)
-                    best = max(best, 1.0 if k >= m - o + 1 else 1.0 - comb(m - o, k) / comb(m, k))
-                total += best
-            out[int(k)] = 100.0 * total / len(images)
-        return out
+        return _i2t_maximum(dataset, ks)
     raise ValueError(f"direction must be 't2i' or 'i2t', got {direction!r}")

@@ -2,13 +2,58 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError, field_validator
 
 from ..errors import DataError
 from ..io import load_toml
+
+CACHE_ENV = "CGRS_CACHE_DIR"
+
+
+def default_cache_dir() -> Path:
+    """Where the stores live when nothing says otherwise: ``CGRS_CACHE_DIR``, else the user's cache
+    folder (``platformdirs.user_cache_dir("cgrs")``, e.g. ``~/.cache/cgrs`` on Linux).
+
+    Example:
+        >>> default_cache_dir()  # doctest: +SKIP
+        PosixPath('/home/me/.cache/cgrs')
+    """
+    import platformdirs
+
+    value = os.environ.get(CACHE_ENV, "").strip()
+    return Path(value).expanduser() if value else Path(platformdirs.user_cache_dir("cgrs"))
+
+
+def check_device(value: str) -> str:
+    """``value`` if torch can run on it here, else a PydanticCustomError saying what can.
+
+    Accepted: ``cpu``, ``cuda`` / ``cuda:<n>`` (a CUDA build of torch that sees that GPU), ``mps``.
+    """
+    from pydantic_core import PydanticCustomError
+
+    device = value.strip().lower()
+    kind, _, number = device.partition(":")
+    if kind not in ("cpu", "cuda", "mps") or (number and (kind != "cuda" or not number.isdigit())):
+        raise PydanticCustomError("device", f"{value!r} is not a device cgrs runs on: use cpu, cuda, cuda:<n> or mps")
+    if kind == "cpu":
+        return device
+    import torch
+
+    if kind == "mps":
+        if not torch.backends.mps.is_available():
+            raise PydanticCustomError("device", "'mps' is not available in this torch or on this machine; use cpu")
+        return device
+    if not torch.cuda.is_available():
+        build = "a CPU-only build" if torch.version.cuda is None else "a CUDA build that sees no GPU"
+        raise PydanticCustomError("device", f"{value!r}: this torch ({torch.__version__}) is {build}; use cpu")
+    if number and int(number) >= torch.cuda.device_count():
+        raise PydanticCustomError("device", f"{value!r}: torch sees {torch.cuda.device_count()} GPU(s) "
+                                            f"(cuda:0..cuda:{torch.cuda.device_count() - 1})")
+    return device
 
 
 class PipelineConfig(BaseModel):
@@ -29,17 +74,27 @@ class PipelineConfig(BaseModel):
     text_encoder: str = Field("minilm", description="minilm | st:<model> | bert-mean:<model>")
     text_encoder_options: dict[str, Any] = Field(default_factory=dict)
     top_k: int = Field(20, ge=1, le=1000, description="candidates re-ranked with captions (the paper's 20)")
-    alpha: float = Field(0.3, ge=0.0, le=1.0, description="weight of the coarse score in the fusion")
+    alpha: float | None = Field(None, ge=0.0, le=1.0, description="weight of the coarse score in the fusion; "
+                                "None: the calibrated value of the (encoder, captioner, sentence encoder) triple, "
+                                "else the paper's 0.3 (cgrs.fusion.calibration.resolve_fusion)")
     normalization: Literal["none", "minmax", "zscore", "auto"] = Field(
         "auto", description="coarse-score normalisation within each candidate list; auto = none for cosines, minmax for rescorer logits")
     caption_pooling: Literal["whole", "max"] = Field(
         "whole", description="whole: one embedding per caption; max: best line of a multi-line caption")
-    cache_dir: Path = Field(Path(".cgrs-cache"), description="embedding store and caption store live here")
-    device: str | None = None
+    cache_dir: Path = Field(default_factory=lambda: default_cache_dir(),
+                            description="embedding store and caption store live here (default_cache_dir())")
+    device: str | None = Field(None, description="cpu | cuda | cuda:<n> | mps; None: cuda when available")
     image_batch_size: int = Field(32, ge=1)
     workers: int = Field(2, ge=0, description="threads decoding images")
     executor: str = Field("local", description="local | ray (for index and caption)")
     executor_options: dict[str, Any] = Field(default_factory=dict)
+    # where each value came from ("config file X" / "flag"; "<field>_options.<key>" per option), for messages
+    _sources: dict[str, str] = PrivateAttr(default_factory=dict)
+
+    @field_validator("device")
+    @classmethod
+    def _device(cls, value: str | None) -> str | None:
+        return None if value is None else check_device(value)
 
     @field_validator("cache_dir", mode="before")
     @classmethod
@@ -66,9 +121,22 @@ class PipelineConfig(BaseModel):
         if path is not None:
             data = load_toml(path)
             values = dict(data.get("pipeline", data))
-        values.update({k: v for k, v in overrides.items() if v is not None})
+        from_file = f"config file {path}"
+        sources = {k: from_file for k in values} | {f"{k}.{o}": from_file for k, v in values.items()
+                                                   if isinstance(v, dict) for o in v}
+        for key, value in overrides.items():
+            if value is None:
+                continue
+            if isinstance(value, dict):  # an options table: a key whose value differs from the file's is a flag's
+                filed = values.get(key) if isinstance(values.get(key), dict) else {}
+                sources.update({f"{key}.{o}": from_file if o in filed and filed[o] == v else "flag"
+                                for o, v in value.items()})
+            sources[key] = "flag"
+            values[key] = value
         try:
-            return cls(**values)
+            config = cls(**values)
+            config._sources = sources
+            return config
         except ValidationError as exc:
             where = f"config file {path}" if path else "options"
             problems = "; ".join(f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in exc.errors())

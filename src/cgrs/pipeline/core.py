@@ -16,51 +16,48 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from ..captioners import CAPTIONERS, Captioner, CaptionRunReport, CaptionStore, resolve_prompt
+from ..captioners import Captioner, CaptionRunReport, CaptionStore
 from ..data.dataset import GalleryImage
 from ..data.images import load_image
-from ..encoders import ENCODERS, RESCORERS, DualEncoder, Rescorer
-from ..fusion import fuse
+from ..encoders import DualEncoder, Rescorer
+from ..factory import (
+    build_captioner,
+    build_encoder,
+    build_rescorer,
+    build_text_encoder,
+    open_caption_store,
+    open_embedding_store,
+    validate_config,
+)
 from ..index import INDEXES, EmbeddingStore, VectorIndex
 from ..index.store import encoder_slug
-from ..text import TEXT_ENCODERS, SentenceEncoder
+from ..text import SentenceEncoder
 from .config import PipelineConfig
+from .ranking import MISSING_CAPTION_SCORE, Candidates, Hit, Ranked, rank_candidates
 
 Progress = Callable[[int], None]
-
-
-@dataclass
-class Hit:
-    """One ranked gallery image with every score that placed it."""
-
-    image_id: str
-    coarse_score: float
-    caption_score: float | None
-    final_score: float
-    coarse_rank: int
-    final_rank: int
-    caption: str | None = None
-    rescore: float | None = None
-
-    def as_dict(self) -> dict:
-        return dict(self.__dict__)
+PAPER_ALPHA = 0.3  # the paper's fusion weight, for captioners nobody calibrated
 
 
 @dataclass
 class SearchResult:
+    """One query's hits in final order (a view of a ``Ranked``) and the per-query time of each step."""
+
     query: str
     hits: list[Hit]
     timings_ms: dict[str, float] = field(default_factory=dict)
 
+    def as_dict(self) -> dict:
+        return {"query": self.query, "hits": [hit.as_dict() for hit in self.hits], "timings_ms": self.timings_ms}
 
-@dataclass
-class Candidates:
-    """Stage-1 output for a batch of queries: gallery rows and scores, best first."""
 
-    rows: np.ndarray            # (q, K) gallery row numbers in coarse order
-    coarse: np.ndarray          # (q, K) the score fusion uses as coarse (ITC cosine, or rescorer score)
-    itc: np.ndarray             # (q, K) ITC cosine of the same rows
-    rescored: bool = False
+@dataclass(frozen=True)
+class FusionSettings:
+    """The fusion a pipeline applies and where its alpha came from (flag/config, calibration, paper)."""
+
+    alpha: float
+    normalization: str
+    source: str
 
 
 class GalleryIndex:
@@ -86,43 +83,47 @@ def load_images(images: Sequence[GalleryImage], workers: int = 2):
 
 
 class Pipeline:
+    """The models and stores of one configuration, and the ranking core over them.
+
+    Models load on first use (``cgrs index`` never loads a captioner). ``candidates`` runs stage 1
+    and scores captions, ``rank`` fuses and re-sorts (``cgrs.pipeline.ranking``), ``search`` returns
+    the hits; ``Retriever`` wraps all of it for everyday use.
+
+    Args:
+        config: the pipeline's configuration (default: the embedded default); validated here, so a
+            misspelt backend or option fails before any model loads or image is read.
+
+    Example:
+        >>> pipe = Pipeline(PipelineConfig(cache_dir="/tmp/cgrs"))                # doctest: +SKIP
+        >>> gallery = pipe.build_index(open_dataset("my_images/").images)          # doctest: +SKIP
+        >>> pipe.search(gallery, "a river with a bridge", k=5)[0].hits[0].image_id  # doctest: +SKIP
+    """
+
     def __init__(self, config: PipelineConfig | None = None) -> None:
         self.config = config or PipelineConfig()
+        from ..executors import validate_executor
+
+        validate_config(self.config)  # every backend and option checked before any model loads or image is read
+        validate_executor(self.config)
         self._caption_vectors: dict[str, np.ndarray] = {}
         self._other_stores: dict[str, EmbeddingStore] = {}
 
     # -- models, loaded on first use ------------------------------------------------------------
     @cached_property
     def encoder(self) -> DualEncoder:
-        options = dict(self.config.encoder_options)
-        if self.config.device:
-            options.setdefault("device", self.config.device)
-        return ENCODERS.create(self.config.encoder, **options)
+        return build_encoder(self.config)
 
     @cached_property
     def rescorer(self) -> Rescorer | None:
-        if not self.config.rescorer:
-            return None
-        options = dict(self.config.rescorer_options)
-        if self.config.device:
-            options.setdefault("device", self.config.device)
-        return RESCORERS.create(self.config.rescorer, **options)
+        return build_rescorer(self.config)
 
     @cached_property
     def text_encoder(self) -> SentenceEncoder:
-        options = dict(self.config.text_encoder_options)
-        if self.config.device:
-            options.setdefault("device", self.config.device)
-        return TEXT_ENCODERS.create(self.config.text_encoder, **options)
+        return build_text_encoder(self.config)
 
     @cached_property
     def captioner(self) -> Captioner:
-        options = dict(self.config.captioner_options)
-        if self.config.prompt is not None:
-            options.setdefault("prompt", resolve_prompt(self.config.prompt))
-        captioner = CAPTIONERS.create(self.config.captioner, **options)
-        captioner.use_embedding_lookup(self.stored_embeddings)
-        return captioner
+        return build_captioner(self.config, embedding_lookup=self.stored_embeddings)
 
     def stored_embeddings(self, encoder_id: str, keys: Sequence[str]) -> dict[str, np.ndarray]:
         """The embeddings by ``encoder_id`` already in this pipeline's store, by content hash (none when
@@ -144,11 +145,11 @@ class Pipeline:
 
     @cached_property
     def caption_store(self) -> CaptionStore:
-        return CaptionStore(self.config.caption_db)
+        return open_caption_store(self.config)
 
     @cached_property
     def embedding_store(self) -> EmbeddingStore:
-        return EmbeddingStore(self.config.embedding_dir, self.encoder.id)
+        return open_embedding_store(self.config, self.encoder.id)
 
     # -- stage 1 ----------------------------------------------------------------------------------
     def embed_gallery(self, images: Sequence[GalleryImage], progress: Progress | None = None) -> np.ndarray:
@@ -236,7 +237,7 @@ class Pipeline:
         a candidate with no caption scores -1, the lowest a cosine can be."""
         unique = np.unique(rows)
         vectors = dict(zip(unique.tolist(), self.caption_vectors([gallery.images[r] for r in unique])))
-        out = np.full(rows.shape, -1.0, dtype=np.float32)
+        out = np.full(rows.shape, MISSING_CAPTION_SCORE, dtype=np.float32)
         for q in range(rows.shape[0]):
             for j, row in enumerate(rows[q]):
                 vec = vectors[int(row)]
@@ -244,46 +245,87 @@ class Pipeline:
                     out[q, j] = float(np.max(vec @ query_vectors[q]))
         return out
 
-    def rerank(self, query_vectors: np.ndarray, gallery: GalleryIndex, candidates: Candidates,
-               alpha: float | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(reordered rows, fused scores, caption scores in the new order) for each query."""
-        alpha = self.config.alpha if alpha is None else alpha
-        sem = self.semantic_scores(query_vectors, gallery, candidates.rows)
-        final = fuse(candidates.coarse, sem, alpha, self.config.resolved_normalization())
-        order = np.argsort(-final, axis=1, kind="stable")
-        take = lambda a: np.take_along_axis(a, order, axis=1)  # noqa: E731
-        return take(candidates.rows), take(final), take(sem)
+    # -- the ranking core ---------------------------------------------------------------------------
+    def fusion_settings(self, alpha: float | None = None) -> FusionSettings:
+        """The alpha and normalisation fusion uses: an explicit ``alpha`` (argument, flag or config) wins,
+        else the calibration stored with the captioner for this (encoder, captioner, text encoder), else
+        the paper's 0.3."""
+        cfg = self.config
+        if alpha is not None or cfg.alpha is not None:
+            return FusionSettings(float(cfg.alpha if alpha is None else alpha), cfg.normalization,
+                                  "argument" if alpha is not None else "flag or config")
+        try:
+            from ..fusion.calibration import resolve_fusion
+        except ImportError:  # calibration module not present: the paper's default
+            return FusionSettings(PAPER_ALPHA, cfg.normalization, f"paper default {PAPER_ALPHA}")
+        found = resolve_fusion(cfg, self.captioner, self.encoder.id, self.text_encoder.id)
+        return FusionSettings(float(found.alpha), found.normalization, found.source)
 
-    # -- one-call search ----------------------------------------------------------------------------
-    def search(self, gallery: GalleryIndex, texts: Sequence[str], k: int | None = None,
-               alpha: float | None = None) -> list[SearchResult]:
-        """Both stages for each query text; captions missing from the store are made first."""
+    def candidates(self, gallery: GalleryIndex, texts: Sequence[str], k: int | None = None, *,
+                   captions: bool = True, query_vectors: np.ndarray | None = None,
+                   progress: Progress | None = None) -> Candidates:
+        """Stage 1 (and the rescorer) for each text, then, with ``captions``, the caption score of every
+        candidate (captions the store lacks are made first, each distinct image once).
+
+        Args:
+            gallery: the built gallery index (``build_index``).
+            texts: the query texts.
+            k: candidates per query (default ``top_k``; at most the gallery size).
+            captions: compute caption scores (False: stage 1 only, e.g. to plan captioning).
+            query_vectors: stage-1 query embeddings when already computed.
+            progress: advanced by the number of images captioned.
+
+        Returns:
+            ``Candidates`` with per-query timings in ``timings_ms``.
+        """
+        texts = list(texts)
+        n = max(1, len(texts))
         t0 = time.perf_counter()
-        query_vectors = self.encode_queries(texts)
+        vectors = self.encode_queries(texts) if query_vectors is None else query_vectors
         t1 = time.perf_counter()
-        candidates = self.coarse(gallery, query_vectors, texts, k)
+        cand = self.coarse(gallery, vectors, texts, k)
         t2 = time.perf_counter()
-        needed = [gallery.images[r] for r in np.unique(candidates.rows)]
-        self.caption(needed)
-        self.caption_vectors(needed)  # embedded once per image; kept out of the rerank timing
-        qv_sem = self.text_encoder.encode(list(texts))
-        t3 = time.perf_counter()
-        rows, final, sem = self.rerank(qv_sem, gallery, candidates, alpha)
-        t4 = time.perf_counter()
-        results = []
+        timings = {"encode_query": (t1 - t0) * 1e3 / n, "stage1": (t2 - t1) * 1e3 / n}
+        if captions:
+            needed = [gallery.images[r] for r in np.unique(cand.rows).tolist()]
+            self.caption(needed, progress)
+            self.caption_vectors(needed)  # embedded once per image
+            t3 = time.perf_counter()
+            cand.caption = self.semantic_scores(self.text_encoder.encode(texts), gallery, cand.rows)
+            t4 = time.perf_counter()
+            timings.update(captions=(t3 - t2) * 1e3 / n, caption_scores=(t4 - t3) * 1e3 / n)
+        cand.timings_ms = timings
+        return cand
+
+    def rank(self, gallery: GalleryIndex, texts: Sequence[str], k: int | None = None,
+             alpha: float | None = None, progress: Progress | None = None) -> Ranked:
+        """Both stages for each text: candidates, caption scores, fusion, final order.
+
+        Example:
+            >>> ranked = pipeline.rank(gallery, ["a river with a bridge"], k=10)  # doctest: +SKIP
+            >>> ranked.rows[0][:3]  # gallery rows, best first  # doctest: +SKIP
+        """
+        cand = self.candidates(gallery, texts, k, progress=progress)
+        fusion = self.fusion_settings(alpha)
+        t = time.perf_counter()
+        ranked = rank_candidates(cand, fusion.alpha, fusion.normalization)
+        ranked.timings_ms["rerank"] = (time.perf_counter() - t) * 1e3 / max(1, len(cand))
+        return ranked
+
+    def results(self, gallery: GalleryIndex, ranked: Ranked, texts: Sequence[str]) -> list[SearchResult]:
+        """``SearchResult`` views of a ranking, with the stored caption of every hit."""
+        out = []
         for q, text in enumerate(texts):
-            coarse_rank = {int(r): i for i, r in enumerate(candidates.rows[q])}
-            coarse_score = dict(zip(candidates.rows[q].tolist(), candidates.itc[q].tolist()))
-            rescore = dict(zip(candidates.rows[q].tolist(), candidates.coarse[q].tolist())) if candidates.rescored else {}
-            captions = self.captions_for([gallery.images[r] for r in rows[q]])
-            hits = [Hit(gallery.ids[r], coarse_score[r], float(sem[q, i]) if sem[q, i] > -1 else None,
-                        float(final[q, i]), coarse_rank[r] + 1, i + 1, captions[i], rescore.get(r))
-                    for i, r in enumerate(rows[q].tolist())]
-            results.append(SearchResult(text, hits, {"encode_query": (t1 - t0) * 1e3 / len(texts),
-                                                     "stage1": (t2 - t1) * 1e3 / len(texts),
-                                                     "captions": (t3 - t2) * 1e3 / len(texts),
-                                                     "rerank": (t4 - t3) * 1e3 / len(texts)}))
-        return results
+            captions = self.captions_for([gallery.images[r] for r in ranked.rows[q].tolist()])
+            out.append(SearchResult(text, ranked.hits(q, gallery.ids, captions), dict(ranked.timings_ms)))
+        return out
+
+    def search(self, gallery: GalleryIndex, texts: str | Sequence[str], k: int | None = None,
+               alpha: float | None = None) -> list[SearchResult]:
+        """Both stages for each query text (one string is one query); captions missing from the store are
+        made first. Returns one ``SearchResult`` per text, hits best first."""
+        texts = [texts] if isinstance(texts, str) else list(texts)
+        return self.results(gallery, self.rank(gallery, texts, k, alpha), texts)
 
     def close(self) -> None:
         if "caption_store" in self.__dict__:

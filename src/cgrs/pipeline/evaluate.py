@@ -12,10 +12,12 @@ from typing import Callable, Sequence
 import numpy as np
 
 from ..data.dataset import Dataset
-from ..fusion import fuse
+from ..errors import DataError
 from ..index.exact import exact_search
 from ..metrics import DEFAULT_KS, RecallResult, recall_at_k, write_per_query
-from .core import Candidates, GalleryIndex, Pipeline
+from ..metrics.ceiling import strict_ceiling
+from .core import GalleryIndex, Pipeline
+from .ranking import MISSING_CAPTION_SCORE, Candidates, Ranked, extend, rank_candidates
 
 ProgressFactory = Callable[[str, int], Callable[[int], None]]
 
@@ -26,18 +28,41 @@ def _no_progress(_label: str, _total: int) -> Callable[[int], None]:
 
 @dataclass
 class Prepared:
-    """Everything the fusion needs, computed once: a sweep over alpha reuses it."""
+    """Everything fusion needs, computed once: a sweep over alpha only re-ranks these arrays.
+
+    ``t2i`` (text to image) and ``i2t`` (image to text) are the candidate lists fusion re-ranks, with
+    their caption scores; ``t2i_itc`` is the deep ITC list the coarse stage is measured on and that
+    fills ranks beyond ``top_k``.
+    """
 
     dataset: Dataset
     gallery: GalleryIndex
     ks: tuple[int, ...]
     t2i_itc: Candidates                     # deep ITC list (coarse stage)
-    t2i: Candidates                         # what fusion re-ranks (ITC or ITC+rescorer), top_k deep
-    t2i_sem: np.ndarray                     # caption scores of t2i.rows
-    i2t_rows: np.ndarray                    # image -> query rows, ITC order
-    i2t_itc: np.ndarray
-    i2t_sem: np.ndarray                     # caption-vs-query scores for the top_k of i2t_rows
+    t2i: Candidates                         # what fusion re-ranks (ITC or ITC+rescorer), top_k deep, captions scored
+    i2t: Candidates | None = None           # image -> query candidates (ITC), top_k deep, captions scored
+    i2t_deep: np.ndarray | None = None      # image -> query rows, deep ITC order
     timings: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def t2i_sem(self) -> np.ndarray:
+        return self.t2i.caption
+
+    @property
+    def i2t_rows(self) -> np.ndarray:
+        return self.i2t_deep if self.i2t_deep is not None else np.zeros((0, 0), np.int64)
+
+    @property
+    def i2t_itc(self) -> np.ndarray:
+        return self.i2t.itc if self.i2t is not None else np.zeros((0, 0), np.float32)
+
+    @property
+    def i2t_sem(self) -> np.ndarray:
+        return self.i2t.caption if self.i2t is not None else np.zeros((0, 0), np.float32)
+
+    def rank_t2i(self, alpha: float, normalization: str) -> Ranked:
+        """The text-to-image ranking for one alpha (through the ranking core)."""
+        return rank_candidates(self.t2i, alpha, normalization)
 
 
 @dataclass
@@ -50,6 +75,7 @@ class EvalReport:
     timings: dict[str, float] = field(default_factory=dict)
     queries: int = 0
     images: int = 0
+    fusion: dict = field(default_factory=dict)  # alpha, normalization and where the alpha came from
 
     def summary(self, direction: str = "text_to_image") -> dict:
         """``{protocol: {stage: {"R@1": .., ...}}}``: the format of ``cgrs evaluate --output-json``."""
@@ -63,7 +89,7 @@ class EvalReport:
             "results": {d: self.summary(d) for d in self.results},
             "mean_recall": {d: {p: {s: round(r.mean_recall, 4) for s, r in st.items()} for p, st in ps.items()}
                             for d, ps in self.results.items()},
-            "ceiling_text_to_image": self.ceiling, "timings_s": self.timings,
+            "ceiling_text_to_image": self.ceiling, "fusion": self.fusion, "timings_s": self.timings,
         }
 
     def markdown(self) -> str:
@@ -81,15 +107,20 @@ class EvalReport:
         return "\n".join(lines)
 
 
-def _extend(reranked: np.ndarray, deep: np.ndarray) -> np.ndarray:
-    """The re-ranked top-K followed by the rest of the deep coarse list (for R@K beyond top_k)."""
-    if deep.shape[1] <= reranked.shape[1]:
-        return reranked
-    return np.concatenate([reranked, deep[:, reranked.shape[1]:]], axis=1)
-
-
 def prepare(pipeline: Pipeline, dataset: Dataset, ks: Sequence[int] = DEFAULT_KS,
             progress: ProgressFactory = _no_progress, directions: Sequence[str] = ("text_to_image", "image_to_text")) -> Prepared:
+    """Embed, search, caption and score captions once for the dataset (both directions by default).
+
+    Args:
+        pipeline: the configured pipeline.
+        dataset: gallery, queries and relevance.
+        ks: the K of Recall@K (the coarse list is kept ``max(ks)`` deep).
+        progress: ``progress(label, total)`` returns an ``advance(n)`` callback.
+        directions: ``text_to_image`` and/or ``image_to_text``.
+
+    Returns:
+        The ``Prepared`` candidates; ``score`` ranks them for any alpha.
+    """
     cfg = pipeline.config
     timings: dict[str, float] = {}
     texts = [q.text for q in dataset.queries]
@@ -109,18 +140,18 @@ def prepare(pipeline: Pipeline, dataset: Dataset, ks: Sequence[int] = DEFAULT_KS
     t = time.perf_counter()
     depth = max(max(ks), cfg.top_k)
     itc = pipeline.coarse(gallery, query_vectors, texts, depth, use_rescorer=False)
-    t2i = pipeline.coarse(gallery, query_vectors, texts, cfg.top_k) if pipeline.rescorer else \
-        Candidates(itc.rows[:, :cfg.top_k], itc.coarse[:, :cfg.top_k], itc.itc[:, :cfg.top_k])
-    i2t_rows = np.zeros((0, 0), np.int64)
-    i2t_itc = np.zeros((0, 0), np.float32)
+    t2i = pipeline.coarse(gallery, query_vectors, texts, cfg.top_k) if pipeline.rescorer else itc.top(cfg.top_k)
+    i2t_deep = None
+    i2t = None
     if "image_to_text" in directions and len(texts):
-        i2t_itc, i2t_rows = exact_search(gallery.vectors, query_vectors, min(depth, len(texts)))
+        i2t_itc, i2t_deep = exact_search(gallery.vectors, query_vectors, min(depth, len(texts)))
+        top = min(cfg.top_k, i2t_deep.shape[1])
+        i2t = Candidates(i2t_deep[:, :top], i2t_itc[:, :top], i2t_itc[:, :top])
     timings["stage1_search"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    needed_rows = np.unique(t2i.rows)
-    if "image_to_text" in directions:
-        needed_rows = np.arange(len(gallery))  # every image's caption scores its candidate texts
+    # image to text: every image's caption scores its candidate texts, so every image needs one
+    needed_rows = np.arange(len(gallery)) if i2t is not None else np.unique(t2i.rows)
     needed = [gallery.images[r] for r in needed_rows]
     report = pipeline.caption(needed, progress("caption", len(pipeline.caption_store.missing(
         [i.key for i in needed], pipeline.captioner.id, pipeline.captioner.prompt_hash))))
@@ -130,27 +161,24 @@ def prepare(pipeline: Pipeline, dataset: Dataset, ks: Sequence[int] = DEFAULT_KS
 
     t = time.perf_counter()
     sem_queries = pipeline.text_encoder.encode(texts)
-    t2i_sem = pipeline.semantic_scores(sem_queries, gallery, t2i.rows)
-    i2t_sem = np.zeros((0, 0), np.float32)
-    if len(i2t_rows):
-        top = i2t_rows[:, :cfg.top_k]
+    t2i.caption = pipeline.semantic_scores(sem_queries, gallery, t2i.rows)
+    if i2t is not None:
         image_vectors = pipeline.caption_vectors(gallery.images)
-        i2t_sem = np.full(top.shape, -1.0, np.float32)
+        i2t.caption = np.full(i2t.rows.shape, MISSING_CAPTION_SCORE, np.float32)
         for i, vec in enumerate(image_vectors):
             if vec is not None:
-                i2t_sem[i] = (sem_queries[top[i]] @ vec.T).max(axis=1)
+                i2t.caption[i] = (sem_queries[i2t.rows[i]] @ vec.T).max(axis=1)
     timings["semantic_scores"] = time.perf_counter() - t
-    return Prepared(dataset, gallery, tuple(ks), itc, t2i, t2i_sem, i2t_rows, i2t_itc, i2t_sem, timings)
+    return Prepared(dataset, gallery, tuple(ks), itc, t2i, i2t, i2t_deep, timings)
 
 
-def score(prep: Prepared, alpha: float, normalization: str, top_k: int) -> dict[str, dict[str, dict[str, RecallResult]]]:
-    """Recall of every stage for one alpha, from prepared candidates."""
+def score(prep: Prepared, alpha: float, normalization: str, top_k: int | None = None) -> dict[str, dict[str, dict[str, RecallResult]]]:
+    """Recall of every stage for one alpha, from prepared candidates (``top_k`` is kept for callers; the
+    prepared lists already have that depth). Returns ``{direction: {protocol: {stage: RecallResult}}}``."""
     data, ks = prep.dataset, prep.ks
     results: dict[str, dict[str, dict[str, RecallResult]]] = {"text_to_image": {}}
-    final = fuse(prep.t2i.coarse, prep.t2i_sem, alpha, normalization)
-    order = np.argsort(-final, axis=1, kind="stable")
-    reranked = _extend(np.take_along_axis(prep.t2i.rows, order, axis=1), prep.t2i_itc.rows)
-    rescored = _extend(prep.t2i.rows, prep.t2i_itc.rows) if prep.t2i.rescored else None
+    reranked = extend(prep.rank_t2i(alpha, normalization).rows, prep.t2i_itc.rows)
+    rescored = extend(prep.t2i.rows, prep.t2i_itc.rows) if prep.t2i.rescored else None
     for protocol in data.protocols:
         relevant = data.relevant_indices(protocol)
         stages = {"coarse": recall_at_k(prep.t2i_itc.rows, relevant, ks)}
@@ -158,35 +186,31 @@ def score(prep: Prepared, alpha: float, normalization: str, top_k: int) -> dict[
             stages["rescored"] = recall_at_k(rescored, relevant, ks)
         stages["reranked"] = recall_at_k(reranked, relevant, ks)
         results["text_to_image"][protocol] = stages
-    if len(prep.i2t_rows):
+    if prep.i2t is not None:
         results["image_to_text"] = {}
-        top = prep.i2t_rows[:, :top_k]
-        final = fuse(prep.i2t_itc[:, :top_k], prep.i2t_sem, alpha, "none" if normalization == "auto" else normalization)
-        order = np.argsort(-final, axis=1, kind="stable")
-        reranked = _extend(np.take_along_axis(top, order, axis=1), prep.i2t_rows)
+        # no rescorer runs in this direction: "auto" resolves as for cosines
+        reranked = extend(rank_candidates(prep.i2t, alpha, normalization).rows, prep.i2t_deep)
         for protocol in data.protocols:
             relevant = data.image_to_text_relevance(protocol)
-            results["image_to_text"][protocol] = {"coarse": recall_at_k(prep.i2t_rows, relevant, ks),
+            results["image_to_text"][protocol] = {"coarse": recall_at_k(prep.i2t_deep, relevant, ks),
                                                   "reranked": recall_at_k(reranked, relevant, ks)}
     return results
 
 
 def _ceiling(dataset: Dataset, ks: Sequence[int]) -> dict[str, dict[str, float]]:
-    try:
-        from ..metrics.ceiling import strict_ceiling
-    except ModuleNotFoundError:
-        return {}
     if "strict" not in dataset.protocols:
         return {}
     return {"strict": {f"R@{k}": round(float(v), 4) for k, v in strict_ceiling(dataset, ks).items()}}
 
 
 def report_from(pipeline: Pipeline, prep: Prepared) -> EvalReport:
-    """The report of the pipeline's configured fusion over prepared candidates."""
+    """The report of the pipeline's fusion (``Pipeline.fusion_settings``) over prepared candidates."""
     cfg, dataset = pipeline.config, prep.dataset
-    results = score(prep, cfg.alpha, cfg.resolved_normalization(), cfg.top_k)
+    fusion = pipeline.fusion_settings()
+    results = score(prep, fusion.alpha, fusion.normalization, cfg.top_k)
     return EvalReport(dataset.name, json.loads(cfg.model_dump_json()), prep.ks, results, _ceiling(dataset, prep.ks),
-                      prep.timings, len(dataset.queries), len(dataset.images))
+                      prep.timings, len(dataset.queries), len(dataset.images),
+                      {"alpha": fusion.alpha, "normalization": fusion.normalization, "source": fusion.source})
 
 
 def evaluate(pipeline: Pipeline, dataset: Dataset, ks: Sequence[int] = DEFAULT_KS,
@@ -194,18 +218,13 @@ def evaluate(pipeline: Pipeline, dataset: Dataset, ks: Sequence[int] = DEFAULT_K
              directions: Sequence[str] = ("text_to_image", "image_to_text")) -> EvalReport:
     """Run both stages over the dataset and measure every stage."""
     if not dataset.protocols:
-        from ..errors import DataError
-
         raise DataError(f"dataset {dataset.name!r} has no relevance judgements: nothing to evaluate")
     prep = prepare(pipeline, dataset, ks, progress, directions)
     report = report_from(pipeline, prep)
-    cfg = pipeline.config
     results = report.results
     if per_query:
         ids = prep.gallery.ids
-        final = fuse(prep.t2i.coarse, prep.t2i_sem, cfg.alpha, cfg.resolved_normalization())
-        order = np.argsort(-final, axis=1, kind="stable")
-        reranked = np.take_along_axis(prep.t2i.rows, order, axis=1)
+        reranked = prep.rank_t2i(report.fusion["alpha"], report.fusion["normalization"]).rows
         flat = {f"{stage}/{protocol}": r for protocol, stages in results["text_to_image"].items()
                 for stage, r in stages.items()}
         write_per_query(per_query, [q.query_id for q in dataset.queries], [q.text for q in dataset.queries],
@@ -264,8 +283,9 @@ def sweep_alpha(pipeline: Pipeline, dataset: Dataset, alphas: Sequence[float], k
     cfg = pipeline.config
     table: dict[str, dict[str, list[float]]] = {}
     coarse: dict[str, dict[str, float]] = {}
+    normalization = pipeline.fusion_settings().normalization  # calibrated with its alpha, or the config's
     for alpha in alphas:
-        results = score(prep, float(alpha), cfg.resolved_normalization(), cfg.top_k)["text_to_image"]
+        results = score(prep, float(alpha), normalization, cfg.top_k)["text_to_image"]
         for protocol, stages in results.items():
             row = table.setdefault(protocol, {f"R@{k}": [] for k in ks})
             for k in ks:

@@ -8,6 +8,8 @@ the index are loaded once, before the first request). Endpoints:
 - ``GET /api/images/{image_id}`` (``?size=`` for a JPEG thumbnail): only images of the gallery,
   looked up by id in the gallery's id map; no part of the request path is ever joined to a file path;
 - ``GET /api/health``; ``GET /openapi.json`` and ``/docs``; ``GET /`` the page (``static/``).
+
+HEAD on each of them answers like GET without the body (``HeadAsGet``).
 """
 
 # No ``from __future__ import annotations``: FastAPI must see the endpoint annotations, which use locals.
@@ -25,6 +27,7 @@ from starlette.concurrency import run_in_threadpool
 
 from ..errors import CgrsError, ImageLoadError
 from ..pipeline import GalleryIndex, Pipeline
+from ..pipeline.ranking import Hit
 from .service import LRUCache, ProgressFactory, SearchService, ServiceLimits
 
 STATIC = Path(__file__).resolve().parent / "static"
@@ -33,15 +36,7 @@ WEB_IMAGE_TYPES = {".jpg": "image/jpeg", ".jpeg": "image/jpeg", ".png": "image/p
 
 
 # -- response models (for the OpenAPI spec) ---------------------------------------------------------
-class HitModel(BaseModel):
-    image_id: str
-    coarse_score: float = Field(description="stage-1 (dual encoder) cosine")
-    caption_score: Optional[float] = Field(description="cos(query, caption); null when the image has no caption")
-    final_score: float = Field(description="alpha * norm(coarse_input) + (1 - alpha) * norm(caption_score)")
-    coarse_rank: int = Field(description="1-based rank in the stage-1 (or rescored) order")
-    final_rank: int = Field(description="1-based rank after caption reranking")
-    caption: Optional[str]
-    rescore: Optional[float] = Field(description="the rescorer's score (the coarse input of fusion) when one is configured")
+HitModel = Hit  # one definition of a hit: the ranking core's (cgrs.pipeline.ranking.Hit)
 
 
 class FusionModel(BaseModel):
@@ -56,7 +51,7 @@ class SearchResponse(BaseModel):
     k: int
     alpha: float
     fusion: FusionModel
-    hits: list[HitModel]
+    hits: list[Hit]
     cached: bool = Field(description="this exact (query, k, alpha) was answered before")
     stage1_cached: bool = Field(description="stage 1 and caption scores came from the candidate cache (or from "
                                             "another request for the same query computing them at the same time)")
@@ -74,6 +69,7 @@ class HealthResponse(BaseModel):
     top_k: int
     max_k: int
     alpha: float
+    alpha_source: str = Field(description="where the default alpha came from: flag or config, calibration, paper default")
     normalization: str
     max_query_chars: int
     cache: dict[str, Any]
@@ -137,7 +133,7 @@ def create_app(pipeline: Pipeline, gallery: GalleryIndex, *, limits: ServiceLimi
     async def search(
         q: Annotated[str, Query(min_length=1, max_length=lim.max_query_chars, description="the query text")],
         k: Annotated[Optional[int], Query(ge=1, le=service.max_k, description=f"candidates re-ranked (default {service.default_k})")] = None,
-        alpha: Annotated[Optional[float], Query(ge=0.0, le=1.0, allow_inf_nan=False, description=f"weight of the coarse score (default {service.config.alpha})")] = None,
+        alpha: Annotated[Optional[float], Query(ge=0.0, le=1.0, allow_inf_nan=False, description=f"weight of the coarse score (default {service.fusion.alpha})")] = None,
     ) -> Response:
         """The top-k of the query, ranked by the fused score (``hits`` in final order)."""
         if not q.strip():
@@ -184,7 +180,30 @@ def create_app(pipeline: Pipeline, gallery: GalleryIndex, *, limits: ServiceLimi
         return FileResponse(STATIC / "index.html", media_type="text/html", headers={"Cache-Control": "no-cache"})
 
     app.mount("/static", StaticFiles(directory=STATIC), name="static")
+    app.add_middleware(HeadAsGet)
     return app
+
+
+class HeadAsGet:
+    """ASGI middleware: HEAD on any GET endpoint answers as GET does (status, headers, Content-Length),
+    without the body. FastAPI routes declare GET only, so HEAD would otherwise be 405."""
+
+    def __init__(self, app) -> None:
+        self.app = app
+
+    async def __call__(self, scope, receive, send) -> None:
+        if scope["type"] != "http" or scope["method"] != "HEAD":
+            await self.app(scope, receive, send)
+            return
+
+        async def headers_only(message) -> None:
+            if message["type"] == "http.response.body":
+                if message.get("more_body", False):
+                    return
+                message = {"type": "http.response.body", "body": b"", "more_body": False}
+            await send(message)
+
+        await self.app(dict(scope, method="GET"), receive, headers_only)
 
 
 def _jpeg(path: Path, size: int | None) -> bytes:

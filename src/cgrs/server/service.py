@@ -19,28 +19,27 @@ from __future__ import annotations
 
 import threading
 import time
-from collections import OrderedDict
 from concurrent.futures import Future
-from dataclasses import dataclass, field
+from dataclasses import dataclass
+from functools import cached_property
 from typing import Any, Callable, Generic, Hashable, TypeVar
 
-import numpy as np
+import cachetools
 
-from ..fusion import fuse
 from ..pipeline import GalleryIndex, Pipeline
+from ..pipeline.ranking import Candidates, rank_candidates
 
 ProgressFactory = Callable[[str, int], Callable[[int], None]]
-MISSING_CAPTION_SCORE = -1.0  # what fusion uses for a candidate without a caption (the lowest cosine)
 
 V = TypeVar("V")
 
 
 class LRUCache(Generic[V]):
-    """A small thread-safe LRU map with hit/miss counters."""
+    """A small thread-safe LRU map with hit/miss counters (``cachetools.LRUCache`` under a lock)."""
 
     def __init__(self, size: int) -> None:
         self.size = max(0, int(size))
-        self._data: OrderedDict[Hashable, V] = OrderedDict()
+        self._data: cachetools.LRUCache[Hashable, V] = cachetools.LRUCache(maxsize=max(1, self.size))
         self._lock = threading.Lock()
         self.hits = 0
         self.misses = 0
@@ -48,9 +47,8 @@ class LRUCache(Generic[V]):
     def get(self, key: Hashable) -> V | None:
         with self._lock:
             if key in self._data:
-                self._data.move_to_end(key)
                 self.hits += 1
-                return self._data[key]
+                return self._data[key]   # marks it most recently used
             self.misses += 1
             return None
 
@@ -63,10 +61,7 @@ class LRUCache(Generic[V]):
         if self.size == 0:
             return
         with self._lock:
-            self._data[key] = value
-            self._data.move_to_end(key)
-            while len(self._data) > self.size:
-                self._data.popitem(last=False)
+            self._data[key] = value      # evicts the least recently used entry beyond ``size``
 
     def __len__(self) -> int:
         return len(self._data)
@@ -88,16 +83,12 @@ class ServiceLimits:
 
 @dataclass
 class CandidateSet:
-    """Everything about one (query, k) that took model time: rows in coarse order and their scores."""
+    """Everything about one (query, k) that took model time: its candidates (one row, caption scores set),
+    their stored captions in coarse order, and how many queries shared the model batch."""
 
-    rows: np.ndarray              # (K,) gallery rows, coarse order
-    fusion_coarse: np.ndarray     # (K,) the coarse score fusion uses (ITC cosine, or the rescorer's score)
-    itc: np.ndarray               # (K,) ITC cosine
-    semantic: np.ndarray          # (K,) cos(query, caption); MISSING_CAPTION_SCORE where there is no caption
+    candidates: Candidates
     captions: list[str | None]
-    rescored: bool
-    timings_ms: dict[str, float] = field(default_factory=dict)  # per query (a batch's time / its size)
-    batch: int = 1                # queries computed in the same model batch
+    batch: int = 1
 
 
 class SearchService:
@@ -121,9 +112,14 @@ class SearchService:
     def config(self):
         return self.pipeline.config
 
+    @cached_property
+    def fusion(self):
+        """The pipeline's fusion settings (explicit alpha, calibrated, or the paper's), fixed at start-up."""
+        return self.pipeline.fusion_settings()
+
     @property
     def normalization(self) -> str:
-        return self.config.resolved_normalization()
+        return self.fusion.normalization
 
     @property
     def default_k(self) -> int:
@@ -161,7 +157,8 @@ class SearchService:
             "text_encoder": pipe.text_encoder.id,
             "top_k": self.default_k,
             "max_k": self.max_k,
-            "alpha": cfg.alpha,
+            "alpha": self.fusion.alpha,
+            "alpha_source": self.fusion.source,
             "normalization": self.normalization,
             "max_query_chars": self.limits.max_query_chars,
         }
@@ -220,32 +217,15 @@ class SearchService:
 
     def _compute_candidates(self, queries: list[str], k: int) -> list[CandidateSet]:
         pipe, gallery = self.pipeline, self.gallery
-        n = len(queries)
-        t0 = time.perf_counter()
-        qv = pipe.encode_queries(queries)
-        t1 = time.perf_counter()
-        cand = pipe.coarse(gallery, qv, queries, k)
-        t2 = time.perf_counter()
-        needed = [gallery.images[r] for r in np.unique(cand.rows).tolist()]
-        pipe.caption(needed)  # only what the caption store lacks
-        t3 = time.perf_counter()
-        sem_qv = pipe.text_encoder.encode(list(queries))
-        semantic = pipe.semantic_scores(sem_qv, gallery, cand.rows)
-        t4 = time.perf_counter()
-        timings = {"encode_query": (t1 - t0) * 1e3 / n, "stage1": (t2 - t1) * 1e3 / n,
-                   "captions": (t3 - t2) * 1e3 / n, "caption_scores": (t4 - t3) * 1e3 / n}
-        out = []
-        for q in range(n):
-            rows = cand.rows[q]
-            captions = pipe.captions_for([gallery.images[r] for r in rows.tolist()])
-            out.append(CandidateSet(rows.copy(), cand.coarse[q].astype(np.float32), cand.itc[q].astype(np.float32),
-                                    semantic[q].astype(np.float32), captions, cand.rescored, dict(timings), n))
-        return out
+        cand = pipe.candidates(gallery, queries, k)
+        return [CandidateSet(cand.select(slice(q, q + 1)),
+                             pipe.captions_for([gallery.images[r] for r in cand.rows[q].tolist()]), len(queries))
+                for q in range(len(queries))]
 
     def key(self, query: str, k: int | None, alpha: float | None) -> tuple[str, int, float]:
         """The cache key: the query stripped of surrounding white space, defaults filled in."""
         return (query.strip(), self.default_k if k is None else int(k),
-                float(self.config.alpha if alpha is None else alpha))
+                float(self.fusion.alpha if alpha is None else alpha))
 
     def lookup(self, query: str, k: int | None = None, alpha: float | None = None) -> dict[str, Any] | None:
         """The cached answer, or None; never runs a model (cheap enough for the event loop)."""
@@ -263,7 +243,7 @@ class SearchService:
         cand, from_cache = self._candidates(query, k)
         t = time.perf_counter()
         answer = self._fuse(query, k, alpha, cand)
-        answer["timings_ms"] = dict(cand.timings_ms) if not from_cache else {}
+        answer["timings_ms"] = dict(cand.candidates.timings_ms) if not from_cache else {}
         answer["timings_ms"]["fusion"] = (time.perf_counter() - t) * 1e3
         answer["timings_ms"]["total"] = (time.perf_counter() - started) * 1e3
         answer["stage1_cached"] = from_cache
@@ -272,33 +252,11 @@ class SearchService:
         return answer, False
 
     def _fuse(self, query: str, k: int, alpha: float, cand: CandidateSet) -> dict[str, Any]:
-        final = fuse(cand.fusion_coarse, cand.semantic, alpha, self.normalization)
-        order = np.argsort(-final, kind="stable")
-        ids = self.gallery.ids
-        hits = []
-        for final_rank, j in enumerate(order.tolist(), start=1):
-            sem = float(cand.semantic[j])
-            hits.append({
-                "image_id": ids[int(cand.rows[j])],
-                "coarse_score": float(cand.itc[j]),
-                "caption_score": sem if sem > MISSING_CAPTION_SCORE else None,
-                "final_score": float(final[j]),
-                "coarse_rank": j + 1,
-                "final_rank": final_rank,
-                "caption": cand.captions[j],
-                "rescore": float(cand.fusion_coarse[j]) if cand.rescored else None,
-            })
-        return {
-            "query": query, "k": k, "alpha": alpha,
-            "fusion": {
-                "normalization": self.normalization,
-                "coarse_input": "rescore" if cand.rescored else "coarse_score",
-                "missing_caption_score": MISSING_CAPTION_SCORE,
-                "formula": "final = alpha * norm(coarse_input) + (1 - alpha) * norm(caption_score or "
-                           "missing_caption_score), norm applied per query over the k candidates",
-            },
-            "hits": hits,
-        }
+        ranked = rank_candidates(cand.candidates, alpha, self.normalization)
+        by_row = dict(zip(cand.candidates.rows[0].tolist(), cand.captions))
+        hits = ranked.hits(0, self.gallery.ids, [by_row[r] for r in ranked.rows[0].tolist()])
+        return {"query": query, "k": k, "alpha": alpha, "fusion": ranked.fusion_summary(),
+                "hits": [hit.as_dict() for hit in hits]}
 
     def stats(self) -> dict[str, Any]:
         return {"answers": self.answers.stats(), "candidates": self.candidates.stats(), "computed": self.computed,

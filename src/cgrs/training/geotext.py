@@ -122,15 +122,6 @@ def param_groups(model: nn.Module, weight_decay: float) -> list[dict[str, Any]]:
     return [{"params": decay, "weight_decay": weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
 
 
-def linear_schedule(total_steps: int, warmup_steps: int) -> Callable[[int], float]:
-    """Linear warm-up from 0 then linear decay to 0 at ``total_steps`` (the official ``linear``)."""
-    def factor(step: int) -> float:
-        if step < warmup_steps:
-            return step / max(1, warmup_steps)
-        return max(0.0, (total_steps - step) / max(1, total_steps - warmup_steps))
-    return factor
-
-
 def _dist_setup(requested: str | None) -> tuple[int, int, torch.device, bool]:
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
@@ -175,150 +166,199 @@ def _set_rng_state(state: dict[str, Any], device: torch.device) -> None:
         torch.cuda.set_rng_state(state["cuda"], device)
 
 
-def train_geotext(cfg: GeoTextTrainConfig, progress: Progress | None = None) -> dict[str, Any]:
-    """Train (or resume) and return a summary: output folder, final checkpoint, steps, last losses.
-
-    ``progress(stage, done, total)`` is called once per optimiser step ("train" stage).
-    """
+def _check_config(cfg: GeoTextTrainConfig) -> None:
     if cfg.data is None:
         raise DataError("train_geotext: no training file given (GeoTextTrainConfig.data, a GeoText train.json)")
     if cfg.output is None:
         raise DataError("train_geotext: no output folder given (GeoTextTrainConfig.output)")
     if cfg.grad_accum < 1 or cfg.batch_size < 1 or cfg.epochs < 1:
         raise DataError("train_geotext: epochs, batch_size and grad_accum must be >= 1")
-    from transformers import AutoTokenizer
 
-    rank, world, device, created_group = _dist_setup(cfg.device)
-    out = Path(cfg.output)
-    out.mkdir(parents=True, exist_ok=True)
-    torch.manual_seed(cfg.seed + rank)
 
-    # model ------------------------------------------------------------------------------------
-    init = load_checkpoint(cfg.init_checkpoint, cfg.trust_checkpoint) if cfg.init_checkpoint else None
-    model_config: GeoTextConfig = resolve_config(cfg.model_config, init.geotext_config if init else None)
-    model = GeoTextModel(model_config)
-    if init is not None:
-        load_into(model, init.state_dict, f"init checkpoint {cfg.init_checkpoint}")
-    model.to(device)
-    try:
-        tokenizer = AutoTokenizer.from_pretrained(str(cfg.tokenizer))
-    except Exception as exc:
-        raise ModelLoadError(f"cannot load the BERT tokenizer {cfg.tokenizer!r}: {exc}") from exc
+class _Run:
+    """One training run, in the parts ``train_geotext`` goes through: model, data, optimisation, resume,
+    then epochs of optimiser steps. Built in that order (the random-number streams depend on it)."""
 
-    # data ---------------------------------------------------------------------------------------
-    records = read_train_json(cfg.data, cfg.image_root, cfg.check_files)
-    dataset = GeoTextTrainDataset(records, model_config.image_res, model_config.image_mean, model_config.image_std,
-                                  model_config.max_words_train, cfg.augment, cfg.seed)
-    sampler = EpochSampler(len(dataset), cfg.seed, rank, world)
-    batches_per_epoch = sampler.per_rank // cfg.batch_size
-    if batches_per_epoch < cfg.grad_accum:
-        raise DataError(f"{cfg.data}: {len(dataset)} records give {batches_per_epoch} batches of {cfg.batch_size} "
-                        f"per device, fewer than grad_accum={cfg.grad_accum}")
-    steps_per_epoch = batches_per_epoch // cfg.grad_accum
-    total_steps = steps_per_epoch * cfg.epochs
-    warmup = int(total_steps * cfg.warmup) if cfg.warmup < 1 else int(cfg.warmup)
+    def __init__(self, cfg: GeoTextTrainConfig) -> None:
+        self.cfg = cfg
+        self.rank, self.world, self.device, self.created_group = _dist_setup(cfg.device)
+        self.out = Path(cfg.output)
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.last = self.out / LAST
+        torch.manual_seed(cfg.seed + self.rank)
+        self._build_model()
+        self._build_data()
+        self._build_optimisation()
+        self.step, self.epoch, self.consumed = 0, 0, 0   # optimiser steps done; current epoch; batches of it consumed
+        self.last_losses: dict[str, float] = {}
+        if cfg.resume and self.last.is_file():
+            self._resume()
 
-    # optimisation -------------------------------------------------------------------------------
-    optimizer = torch.optim.AdamW(param_groups(model, cfg.weight_decay), lr=cfg.lr, betas=(0.9, 0.98), eps=1e-8)
-    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, linear_schedule(total_steps, warmup))
-    amp_dtype = _precision(cfg.mixed_precision, device)
-    scaler = torch.amp.GradScaler("cuda", enabled=amp_dtype is torch.float16)
-    weights = LossWeights(grounding=cfg.grounding_weight, spatial=cfg.spatial_weight)
-    module = TrainingModule(model, weights)
-    runner: nn.Module = module
-    if world > 1:
-        runner = nn.parallel.DistributedDataParallel(
-            module, device_ids=[device.index] if device.type == "cuda" else None, find_unused_parameters=True)
+    def _build_model(self) -> None:
+        """The model (from the init checkpoint, else random) on the device, and the BERT tokenizer."""
+        from transformers import AutoTokenizer
 
-    # resume -------------------------------------------------------------------------------------
-    step, epoch, consumed = 0, 0, 0   # optimiser steps done; current epoch; batches of it consumed
-    last = out / LAST
-    if cfg.resume and last.is_file():
-        state = torch.load(last, map_location="cpu", weights_only=True)
+        cfg = self.cfg
+        init = load_checkpoint(cfg.init_checkpoint, cfg.trust_checkpoint) if cfg.init_checkpoint else None
+        self.model_config: GeoTextConfig = resolve_config(cfg.model_config, init.geotext_config if init else None)
+        self.model = GeoTextModel(self.model_config)
+        if init is not None:
+            load_into(self.model, init.state_dict, f"init checkpoint {cfg.init_checkpoint}")
+        self.model.to(self.device)
+        try:
+            self.tokenizer = AutoTokenizer.from_pretrained(str(cfg.tokenizer))
+        except Exception as exc:
+            raise ModelLoadError(f"cannot load the BERT tokenizer {cfg.tokenizer!r}: {exc}") from exc
+
+    def _build_data(self) -> None:
+        """The augmented dataset, this rank's sampler and the schedule's length in optimiser steps."""
+        cfg, mc = self.cfg, self.model_config
+        records = read_train_json(cfg.data, cfg.image_root, cfg.check_files)
+        self.dataset = GeoTextTrainDataset(records, mc.image_res, mc.image_mean, mc.image_std, mc.max_words_train,
+                                           cfg.augment, cfg.seed)
+        self.sampler = EpochSampler(len(self.dataset), cfg.seed, self.rank, self.world)
+        batches_per_epoch = self.sampler.per_rank // cfg.batch_size
+        if batches_per_epoch < cfg.grad_accum:
+            raise DataError(f"{cfg.data}: {len(self.dataset)} records give {batches_per_epoch} batches of {cfg.batch_size} "
+                            f"per device, fewer than grad_accum={cfg.grad_accum}")
+        self.steps_per_epoch = batches_per_epoch // cfg.grad_accum
+        self.total_steps = self.steps_per_epoch * cfg.epochs
+
+    def _build_optimisation(self) -> None:
+        """AdamW, linear warm-up and decay (transformers' schedule, the official ``linear``), AMP, DDP."""
+        from transformers import get_linear_schedule_with_warmup
+
+        cfg, device = self.cfg, self.device
+        warmup = int(self.total_steps * cfg.warmup) if cfg.warmup < 1 else int(cfg.warmup)
+        self.optimizer = torch.optim.AdamW(param_groups(self.model, cfg.weight_decay), lr=cfg.lr, betas=(0.9, 0.98),
+                                           eps=1e-8)
+        self.scheduler = get_linear_schedule_with_warmup(self.optimizer, warmup, self.total_steps)
+        self.amp_dtype = _precision(cfg.mixed_precision, device)
+        self.scaler = torch.amp.GradScaler("cuda", enabled=self.amp_dtype is torch.float16)
+        module = TrainingModule(self.model, LossWeights(grounding=cfg.grounding_weight, spatial=cfg.spatial_weight))
+        self.runner: nn.Module = module
+        if self.world > 1:
+            self.runner = nn.parallel.DistributedDataParallel(
+                module, device_ids=[device.index] if device.type == "cuda" else None, find_unused_parameters=True)
+
+    def _resume(self) -> None:
+        """Continue from ``checkpoint_last.pth``: weights, optimiser, schedule, scaler, RNG, position."""
+        state = torch.load(self.last, map_location="cpu", weights_only=True)
         if state.get("format_train") != "cgrs-geotext-train/1":
-            raise ModelLoadError(f"{last} is not a resumable training checkpoint of this project")
-        load_into(model, state["model"], f"checkpoint {last}")
-        optimizer.load_state_dict(state["optimizer"])
-        scheduler.load_state_dict(state["lr_scheduler"])
-        scaler.load_state_dict(state["scaler"])
+            raise ModelLoadError(f"{self.last} is not a resumable training checkpoint of this project")
+        load_into(self.model, state["model"], f"checkpoint {self.last}")
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.scheduler.load_state_dict(state["lr_scheduler"])
+        self.scaler.load_state_dict(state["scaler"])
         saved_world = int(state.get("world_size", 1))
-        if saved_world != world:
-            raise DataError(f"{last} was written by {saved_world} process(es), this run has {world}: resume with "
-                            f"the same number, or start a new output folder with init_checkpoint={last}")
-        step, epoch, consumed = int(state["step"]), int(state["epoch"]), int(state["batches_in_epoch"])
-        _set_rng_state(state["rng"][rank] if isinstance(state["rng"], list) else state["rng"], device)
+        if saved_world != self.world:
+            raise DataError(f"{self.last} was written by {saved_world} process(es), this run has {self.world}: resume "
+                            f"with the same number, or start a new output folder with init_checkpoint={self.last}")
+        self.step, self.epoch, self.consumed = int(state["step"]), int(state["epoch"]), int(state["batches_in_epoch"])
+        rng = state["rng"]
+        _set_rng_state(rng[self.rank] if isinstance(rng, list) else rng, self.device)
 
-    def save(path: Path) -> None:
-        rngs: Any = _rng_state(device)
-        if world > 1:
-            gathered: list[Any] = [None] * world
+    def save(self, path: Path) -> None:
+        """A checkpoint that resumes exactly (every rank's RNG gathered; rank 0 writes)."""
+        rngs: Any = _rng_state(self.device)
+        if self.world > 1:
+            gathered: list[Any] = [None] * self.world
             dist.all_gather_object(gathered, {k: v.cpu() for k, v in rngs.items()})
             rngs = gathered
-        if rank == 0:
-            save_checkpoint(path, model, model_config, optimizer=optimizer.state_dict(),
-                            lr_scheduler=scheduler.state_dict(), scaler=scaler.state_dict(), step=step, epoch=epoch,
-                            batches_in_epoch=consumed, rng=rngs, world_size=world, train_config=cfg.to_dict(),
-                            format_train="cgrs-geotext-train/1")
-        if world > 1:
+        if self.rank == 0:
+            save_checkpoint(path, self.model, self.model_config, optimizer=self.optimizer.state_dict(),
+                            lr_scheduler=self.scheduler.state_dict(), scaler=self.scaler.state_dict(), step=self.step,
+                            epoch=self.epoch, batches_in_epoch=self.consumed, rng=rngs, world_size=self.world,
+                            train_config=self.cfg.to_dict(), format_train="cgrs-geotext-train/1")
+        if self.world > 1:
             dist.barrier()
 
-    log_file = out / "train_log.jsonl"
-    stop = cfg.max_steps if cfg.max_steps is not None else total_steps
-    last_losses: dict[str, float] = {}
-    started = time.perf_counter()
-    runner.train()
-    while epoch < cfg.epochs and step < stop:
-        dataset.set_epoch(epoch)
-        sampler.set_epoch(epoch, skip=consumed * cfg.batch_size)
+    def train(self, progress: Progress | None) -> None:
+        """Epochs until the schedule or ``max_steps`` ends; a checkpoint every ``save_every`` steps and per epoch."""
+        cfg = self.cfg
+        stop = cfg.max_steps if cfg.max_steps is not None else self.total_steps
+        self.runner.train()
+        while self.epoch < cfg.epochs and self.step < stop:
+            self._train_epoch(stop, progress)
+            if self.consumed >= self.steps_per_epoch * cfg.grad_accum:
+                self.epoch, self.consumed = self.epoch + 1, 0
+                self.save(self.last)
+                if self.rank == 0:
+                    shutil.copyfile(self.last, self.out / f"checkpoint_epoch{self.epoch - 1}.pth")
+
+    def _train_epoch(self, stop: int, progress: Progress | None) -> None:
+        """The rest of the current epoch (from the batch a resumed run stopped at)."""
+        cfg, device = self.cfg, self.device
+        self.dataset.set_epoch(self.epoch)
+        self.sampler.set_epoch(self.epoch, skip=self.consumed * cfg.batch_size)
         loader = torch.utils.data.DataLoader(
-            dataset, batch_size=cfg.batch_size, sampler=sampler, collate_fn=Collate(tokenizer, model_config.max_tokens),
-            num_workers=cfg.num_workers, drop_last=True, pin_memory=device.type == "cuda",
-            generator=torch.Generator().manual_seed(cfg.seed + epoch))   # leaves the global RNG alone
+            self.dataset, batch_size=cfg.batch_size, sampler=self.sampler,
+            collate_fn=Collate(self.tokenizer, self.model_config.max_tokens), num_workers=cfg.num_workers,
+            drop_last=True, pin_memory=device.type == "cuda",
+            generator=torch.Generator().manual_seed(cfg.seed + self.epoch))   # leaves the global RNG alone
         sums: dict[str, float] = {}
         for batch in loader:
-            if consumed >= steps_per_epoch * cfg.grad_accum or step >= stop:
+            if self.consumed >= self.steps_per_epoch * cfg.grad_accum or self.step >= stop:
                 break
-            batch = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
-            final_micro = (consumed + 1) % cfg.grad_accum == 0
-            sync = runner.no_sync() if (world > 1 and not final_micro) else contextlib.nullcontext()
-            autocast = (torch.autocast(device.type, dtype=amp_dtype) if amp_dtype is not None
-                        else contextlib.nullcontext())
-            with sync:
-                with autocast:
-                    losses = runner(batch)
-                scaler.scale(losses["total"] / cfg.grad_accum).backward()
-            for name, value in losses.items():
+            final_micro = (self.consumed + 1) % cfg.grad_accum == 0
+            for name, value in self._backward({k: v.to(device, non_blocking=True) for k, v in batch.items()},
+                                              final_micro).items():
                 sums[name] = sums.get(name, 0.0) + float(value.detach())
-            consumed += 1
+            self.consumed += 1
             if not final_micro:
                 continue
-            if cfg.max_grad_norm:
-                scaler.unscale_(optimizer)
-                torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.max_grad_norm)
-            scaler.step(optimizer)
-            scaler.update()
-            optimizer.zero_grad(set_to_none=True)
-            scheduler.step()
-            step += 1
-            last_losses = {k: v / cfg.grad_accum for k, v in sums.items()}
+            self._optimizer_step()
+            self.last_losses = {k: v / cfg.grad_accum for k, v in sums.items()}
             sums = {}
             if progress:
-                progress("train", step, total_steps)
-            if rank == 0 and (step % cfg.log_every == 0 or step == 1):
-                with open(log_file, "a", encoding="utf-8") as fh:
-                    fh.write(json.dumps({"step": step, "epoch": epoch, "lr": scheduler.get_last_lr()[0],
-                                         **{k: round(v, 6) for k, v in last_losses.items()}}) + "\n")
-            if step % cfg.save_every == 0:
-                save(last)
-        if consumed >= steps_per_epoch * cfg.grad_accum:
-            epoch, consumed = epoch + 1, 0
-            save(last)
-            if rank == 0:
-                shutil.copyfile(last, out / f"checkpoint_epoch{epoch - 1}.pth")
-    save(last)
-    if created_group:
+                progress("train", self.step, self.total_steps)
+            self._log()
+            if self.step % cfg.save_every == 0:
+                self.save(self.last)
+
+    def _backward(self, batch: dict[str, torch.Tensor], final_micro: bool) -> dict[str, torch.Tensor]:
+        """Losses of one micro-batch, gradients accumulated (DDP syncs only on the last micro-batch)."""
+        sync = self.runner.no_sync() if (self.world > 1 and not final_micro) else contextlib.nullcontext()
+        autocast = (torch.autocast(self.device.type, dtype=self.amp_dtype) if self.amp_dtype is not None
+                    else contextlib.nullcontext())
+        with sync:
+            with autocast:
+                losses = self.runner(batch)
+            self.scaler.scale(losses["total"] / self.cfg.grad_accum).backward()
+        return losses
+
+    def _optimizer_step(self) -> None:
+        if self.cfg.max_grad_norm:
+            self.scaler.unscale_(self.optimizer)
+            torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.cfg.max_grad_norm)
+        self.scaler.step(self.optimizer)
+        self.scaler.update()
+        self.optimizer.zero_grad(set_to_none=True)
+        self.scheduler.step()
+        self.step += 1
+
+    def _log(self) -> None:
+        if self.rank == 0 and (self.step % self.cfg.log_every == 0 or self.step == 1):
+            with open(self.out / "train_log.jsonl", "a", encoding="utf-8") as fh:
+                fh.write(json.dumps({"step": self.step, "epoch": self.epoch, "lr": self.scheduler.get_last_lr()[0],
+                                     **{k: round(v, 6) for k, v in self.last_losses.items()}}) + "\n")
+
+
+def train_geotext(cfg: GeoTextTrainConfig, progress: Progress | None = None) -> dict[str, Any]:
+    """Train (or resume) and return a summary: output folder, final checkpoint, steps, last losses.
+
+    ``progress(stage, done, total)`` is called once per optimiser step ("train" stage).
+
+        train_geotext(GeoTextTrainConfig(data="train.json", output="runs/a", init_checkpoint="official.pth"))
+    """
+    _check_config(cfg)
+    run = _Run(cfg)
+    started = time.perf_counter()
+    run.train(progress)
+    run.save(run.last)
+    if run.created_group:
         dist.destroy_process_group()
-    return {"output": str(out), "checkpoint": str(last), "steps": step, "total_steps": total_steps,
-            "epochs_done": epoch, "losses": last_losses, "seconds": round(time.perf_counter() - started, 2),
-            "world_size": world, "device": str(device),
-            "mixed_precision": str(amp_dtype).replace("torch.", "") if amp_dtype else "no"}
+    return {"output": str(run.out), "checkpoint": str(run.last), "steps": run.step, "total_steps": run.total_steps,
+            "epochs_done": run.epoch, "losses": run.last_losses, "seconds": round(time.perf_counter() - started, 2),
+            "world_size": run.world, "device": str(run.device),
+            "mixed_precision": str(run.amp_dtype).replace("torch.", "") if run.amp_dtype else "no"}

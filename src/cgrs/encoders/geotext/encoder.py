@@ -18,8 +18,11 @@ from typing import Any, Sequence
 
 import numpy as np
 from PIL import Image
+from pydantic import Field
 
 from ...errors import DataError, ModelLoadError
+from ...fingerprint import weights_fingerprint
+from ...registry import Options
 from ..base import ENCODERS, RESCORERS, DualEncoder, Rescorer
 from .config import GeoTextConfig
 
@@ -35,10 +38,8 @@ def resolve_device(device: str | None) -> str:
 
 
 def fingerprint(path: Path) -> str:
-    """Path plus size and mtime of the file: retrained weights get a new encoder id."""
-    stat = path.stat()
-    digest = hashlib.sha256(f"{path.resolve()}:{stat.st_size}:{int(stat.st_mtime)}".encode()).hexdigest()[:12]
-    return f"{path.resolve()}@{digest}"
+    """Path plus the content digest of the checkpoint (``cgrs.fingerprint``): retrained weights get a new id."""
+    return f"{path.resolve()}@{weights_fingerprint(path, length=12)}"
 
 
 def resolve_config(config: str | GeoTextConfig | dict | None, from_file: GeoTextConfig | None) -> GeoTextConfig:
@@ -98,7 +99,8 @@ class GeoTextRuntime:
                                  f"{self.config.text.vocab_size}-word vocabulary")
         self.transform = ImageTransform(self.config.image_res, self.config.image_mean, self.config.image_std)
         arch = hashlib.sha256(json.dumps(self.config.to_dict(), sort_keys=True).encode()).hexdigest()[:8]
-        self.id = f"geotext:{fingerprint(self.path)}:{arch}"
+        self.weights = fingerprint(self.path)   # hashed once; the encoder and the rescorer ids share it
+        self.id = f"geotext:{self.weights}:{arch}"
 
     def clean(self, texts: Sequence[str]) -> list[str]:
         from .preprocess import pre_caption
@@ -181,7 +183,7 @@ class GeoTextRescorer(Rescorer):
 
     def __init__(self, runtime: GeoTextRuntime, batch_size: int = 64, token_cache: int = 512) -> None:
         self.runtime = runtime
-        self.id = f"geotext-itm:{fingerprint(runtime.path)}"
+        self.id = f"geotext-itm:{runtime.weights}"
         self.batch_size = batch_size
         self.token_cache = token_cache
         self._cache: OrderedDict[str, Any] = OrderedDict()
@@ -240,35 +242,40 @@ class GeoTextRescorer(Rescorer):
         return self.rescore_tokens(query, self.image_tokens(images))
 
 
-def _options(kwargs: dict[str, Any]) -> dict[str, Any]:
-    known = {"tokenizer", "device", "fp16", "config", "trust_checkpoint"}
-    return {k: v for k, v in kwargs.items() if k in known}
+class GeoTextOptions(Options):
+    """Options of ``geotext:<checkpoint>`` (and, with ``GeoTextRescorerOptions``, ``geotext-itm``)."""
+
+    tokenizer: str | None = None         # BERT tokenizer folder or hub id (default bert-base-uncased)
+    device: str | None = None
+    fp16: bool | None = None             # default: on for CUDA
+    config: str | dict | None = None     # official | tiny | a JSON path or table (default: the checkpoint's)
+    trust_checkpoint: bool = False
+    image_batch_size: int = Field(32, ge=1)
+    text_batch_size: int = Field(128, ge=1)
 
 
-def _check_unknown(kwargs: dict[str, Any], allowed: set[str], backend: str) -> None:
-    unknown = sorted(set(kwargs) - allowed)
-    if unknown:
-        raise ModelLoadError(f"{backend}: unknown options {', '.join(unknown)}; known: {', '.join(sorted(allowed))}")
+class GeoTextRescorerOptions(Options):
+    """Options of ``geotext-itm:<checkpoint>``."""
+
+    tokenizer: str | None = None
+    device: str | None = None
+    fp16: bool | None = None
+    config: str | dict | None = None
+    trust_checkpoint: bool = False
+    batch_size: int = Field(64, ge=1)    # candidates through the fusion layers at once
+    token_cache: int = Field(512, ge=0)  # images whose tokens stay on the device (0: off)
 
 
-@ENCODERS.register("geotext", "GeoText-1652 baseline (Swin-B + BERT, ITC): geotext:<checkpoint .pth>; "
-                              "options tokenizer, device, fp16, config, trust_checkpoint")
-def geotext_encoder(checkpoint: str | None = None, image_batch_size: int = 32, text_batch_size: int = 128,
-                    **options: Any) -> GeoTextEncoder:
-    """Options: ``tokenizer`` (BERT folder or hub id, default bert-base-uncased), ``device``,
-    ``fp16`` (default: on for CUDA), ``config`` (official | tiny | JSON path), ``trust_checkpoint``."""
-    if not checkpoint:
-        raise ModelLoadError("the geotext encoder needs a checkpoint: geotext:<path to geotext_official_checkpoint.pth>")
-    _check_unknown(options, {"tokenizer", "device", "fp16", "config", "trust_checkpoint"}, "geotext")
-    return GeoTextEncoder(shared_runtime(checkpoint, **_options(options)), image_batch_size, text_batch_size)
+@ENCODERS.register("geotext", "GeoText-1652 baseline (Swin-B + BERT, ITC): geotext:<checkpoint .pth>",
+                   options=GeoTextOptions, argument="checkpoint", required=True)
+def geotext_encoder(checkpoint: str, image_batch_size: int = 32, text_batch_size: int = 128,
+                    **runtime: Any) -> GeoTextEncoder:
+    """The ITC dual encoder; ``runtime``: tokenizer, device, fp16, config, trust_checkpoint (``GeoTextOptions``)."""
+    return GeoTextEncoder(shared_runtime(checkpoint, **runtime), image_batch_size, text_batch_size)
 
 
-@RESCORERS.register("geotext-itm", "GeoText-1652 ITM head (match logit of the fusion layers): geotext-itm:<checkpoint .pth>")
-def geotext_rescorer(checkpoint: str | None = None, batch_size: int = 64, token_cache: int = 512,
-                     **options: Any) -> GeoTextRescorer:
-    """Same options as ``geotext``; ``batch_size`` candidates go through the fusion layers at once;
-    ``token_cache`` images keep their tokens on the device between queries."""
-    if not checkpoint:
-        raise ModelLoadError("the geotext-itm rescorer needs a checkpoint: geotext-itm:<path to the .pth>")
-    _check_unknown(options, {"tokenizer", "device", "fp16", "config", "trust_checkpoint"}, "geotext-itm")
-    return GeoTextRescorer(shared_runtime(checkpoint, **_options(options)), batch_size, token_cache)
+@RESCORERS.register("geotext-itm", "GeoText-1652 ITM head (match logit of the fusion layers): geotext-itm:<checkpoint .pth>",
+                    options=GeoTextRescorerOptions, argument="checkpoint", required=True)
+def geotext_rescorer(checkpoint: str, batch_size: int = 64, token_cache: int = 512, **runtime: Any) -> GeoTextRescorer:
+    """The ITM rescorer (``GeoTextRescorerOptions``); shares the loaded model with ``geotext`` on the same file."""
+    return GeoTextRescorer(shared_runtime(checkpoint, **runtime), batch_size, token_cache)

@@ -1,0 +1,203 @@
+"""Fill a ``ReportData`` from ``prepare()``'s output, and the one-call report of ``cgrs evaluate --report``."""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from pathlib import Path
+from typing import Callable, Mapping, Sequence
+
+import numpy as np
+
+from ..fusion.calibration import image_class
+from ..metrics import first_hit_ranks, recall_at_k
+from .html import write_report
+from .model import QueryExample, RankedImage, ReportData
+
+SHOW = 5                      # thumbnails per row (the paper's qualitative figure shows five)
+MAX_CLASSES = 60              # per-class recall only when the ids name few classes (UCM: 21)
+
+
+def _extend(rows: np.ndarray, deep: np.ndarray) -> np.ndarray:
+    return rows if deep.shape[1] <= rows.shape[1] else np.concatenate([rows, deep[:, rows.shape[1]:]], axis=1)
+
+
+def pick_queries(coarse_rank: np.ndarray, final_rank: np.ndarray, sample: int, seed: int = 0,
+                 groups: Sequence[str] | None = None) -> list[tuple[int, str]]:
+    """Up to ``sample`` query numbers with a note each: a third where reranking moved the first relevant
+    image up, a third where it moved it down, the rest at random; deterministic for a seed.
+
+    ``coarse_rank`` / ``final_rank``: 0-based first-relevant rank of each query (-1: not in the list);
+    ``groups``: e.g. each query's source image: queries of a group not yet shown are preferred."""
+    rng = np.random.default_rng(seed)
+    depth = 1 + int(max(coarse_rank.max(initial=0), final_rank.max(initial=0)))
+    c = np.where(coarse_rank < 0, depth, coarse_rank)
+    f = np.where(final_rank < 0, depth, final_rank)
+    up, down = np.flatnonzero(f < c), np.flatnonzero(f > c)
+    chosen: list[int] = []
+    seen: set[str] = set()
+
+    def take(pool: np.ndarray, n: int) -> None:
+        order = [int(q) for q in rng.permutation(pool) if int(q) not in chosen]
+        for _ in range(min(n, len(order))):
+            fresh = [q for q in order if groups is None or groups[q] not in seen]
+            q = (fresh or order)[0]
+            order.remove(q)
+            chosen.append(q)
+            if groups is not None:
+                seen.add(groups[q])
+
+    take(up, sample // 3)
+    take(down, sample // 3)
+    take(np.arange(len(c)), max(0, min(sample, len(c)) - len(chosen)))
+
+    def note(q: int) -> str:
+        name = lambda r: "not in the list" if r == depth else f"rank {r + 1}"  # noqa: E731
+        if f[q] < c[q]:
+            return f"reranking moved the first relevant image up: {name(c[q])} -> {name(f[q])}"
+        if f[q] > c[q]:
+            return f"reranking moved the first relevant image down: {name(c[q])} -> {name(f[q])}"
+        return f"first relevant image unchanged at {name(c[q])}" if c[q] < depth else "no relevant image in the candidates"
+
+    return [(int(q), note(int(q))) for q in sorted(chosen)]
+
+
+def per_class_recall(hit_ranks: Mapping[str, np.ndarray], query_classes: Sequence[str],
+                     ks: Sequence[int]) -> dict[str, dict[str, dict[str, float]]]:
+    """class -> stage -> ``{"R@K": percent}`` from each stage's 0-based first-hit ranks (-1: missed)."""
+    by_class: dict[str, list[int]] = defaultdict(list)
+    for q, cls in enumerate(query_classes):
+        by_class[cls].append(q)
+    out: dict[str, dict[str, dict[str, float]]] = {}
+    for cls, members in by_class.items():
+        idx = np.asarray(members)
+        out[cls] = {stage: {f"R@{k}": float(100 * np.mean((ranks[idx] >= 0) & (ranks[idx] < k))) for k in ks}
+                    for stage, ranks in hit_ranks.items()}
+    return out
+
+
+def report_data_from_prepared(pipeline, prep, sweep=None, sample: int = 12, title: str | None = None,
+                              classes: Mapping[str, str] | None = None, fusion=None, seed: int = 0) -> ReportData:
+    """The report's data from ``prepare()``'s ``Prepared`` (text-to-image), at the pipeline's fusion.
+
+    Args:
+        pipeline: the ``Pipeline`` that prepared ``prep`` (its captions come from its store).
+        prep: ``cgrs.pipeline.evaluate.prepare(...)``'s result.
+        sweep: an alpha ``SweepResult`` to plot, or None.
+        sample: how many queries to show.
+        title: the page title (default: the dataset's name).
+        classes: image id -> class (default: the id's prefix, e.g. UCM's ``harbor12`` -> ``harbor``).
+        fusion: ``FusionSettings`` to rank with (default: ``resolve_fusion`` for the pipeline's triple).
+        seed: the query sample's seed.
+
+    Returns:
+        a ``ReportData`` for ``write_report``.
+    """
+    from ..fusion.calibration import resolve_fusion
+    from ..pipeline.evaluate import score
+
+    dataset, gallery, cfg = prep.dataset, prep.gallery, pipeline.config
+    if fusion is None:
+        fusion = resolve_fusion(cfg, pipeline.captioner, pipeline.encoder.id, pipeline.text_encoder.id)
+    ks = tuple(prep.ks)
+    results = score(prep, fusion.alpha, fusion.normalization, cfg.top_k)["text_to_image"]
+    ranked = prep.rank_t2i(fusion.alpha, fusion.normalization)
+    deep = prep.t2i_itc.rows
+    reranked_rows = _extend(ranked.rows, deep)
+    stages_rows = {"coarse": deep}
+    if prep.t2i.rescored:
+        stages_rows["rescored"] = _extend(prep.t2i.rows, deep)
+    stages_rows["reranked"] = reranked_rows
+
+    curve_ks = list(range(1, deep.shape[1] + 1))
+    curves = {protocol: {stage: [float(v) for v in recall_at_k(rows, dataset.relevant_indices(protocol), curve_ks).recalls.values()]
+                         for stage, rows in stages_rows.items()} for protocol in dataset.protocols}
+
+    protocol = dataset.default_protocol or (dataset.protocols[0] if dataset.protocols else "")
+    relevant = dataset.relevant_indices(protocol) if protocol else [[] for _ in dataset.queries]
+    hit_ranks = {stage: first_hit_ranks(rows, relevant) for stage, rows in stages_rows.items()}
+
+    class_of = dict(classes) if classes else {i: image_class(i) for i in gallery.ids}
+    per_class: dict[str, dict[str, dict[str, float]]] = {}
+    if protocol and 1 < len(set(class_of.values())) <= MAX_CLASSES:
+        query_classes = []
+        for q, query in enumerate(dataset.queries):
+            source = query.source_image or (gallery.ids[relevant[q][0]] if relevant[q] else None)
+            query_classes.append(class_of.get(source, "?") if source else "?")
+        per_class = per_class_recall(hit_ranks, query_classes, ks)
+
+    examples = []
+    base = "rescored" if prep.t2i.rescored else "coarse"
+    sources = [q.source_image or q.query_id for q in dataset.queries]
+    for q, note in pick_queries(hit_ranks[base], hit_ranks["reranked"], sample, seed, sources):
+        rel = set(relevant[q])
+        before_rows = prep.t2i.rows[q, :SHOW].tolist()
+        after_rows = ranked.rows[q, :SHOW].tolist()
+        captions = pipeline.captions_for([gallery.images[r] for r in after_rows])
+        where = {int(r): j for j, r in enumerate(ranked.rows[q].tolist())}
+
+        def item(row: int, caption: str | None) -> RankedImage:
+            j = where[row]
+            sem = float(ranked.caption[q, j])
+            return RankedImage(gallery.ids[row], Path(gallery.images[row].path), float(ranked.coarse[q, j]),
+                               sem if sem > -1.0 else None, float(ranked.final[q, j]), caption,
+                               int(ranked.coarse_rank[q, j]), j + 1, row in rel)
+
+        examples.append(QueryExample(dataset.queries[q].query_id, dataset.queries[q].text,
+                                     [gallery.ids[r] for r in relevant[q]],
+                                     [item(r, None) for r in before_rows],
+                                     [item(r, c) for r, c in zip(after_rows, captions)], note))
+
+    ceiling = {}
+    if "strict" in dataset.protocols and all(q.source_image for q in dataset.queries):
+        from ..metrics.ceiling import strict_ceiling
+
+        ceiling = {"strict": {f"R@{k}": float(v) for k, v in strict_ceiling(dataset, ks).items()}}
+    return ReportData(
+        title=title or f"cgrs report: {dataset.name}", dataset=dataset.name, images=len(gallery), queries=len(dataset.queries),
+        models={"encoder": pipeline.encoder.id, "captioner": pipeline.captioner.id, "sentence encoder": pipeline.text_encoder.id,
+                **({"rescorer": cfg.rescorer} if cfg.rescorer else {})},
+        alpha=float(fusion.alpha), normalization=str(fusion.normalization), fusion_source=str(fusion.source),
+        top_k=int(prep.t2i.rows.shape[1]), ks=ks,
+        recall={p: {s: {f"R@{k}": float(r.recalls[k]) for k in ks} for s, r in stages.items()} for p, stages in results.items()},
+        ceiling=ceiling, curve_ks=curve_ks, curves=curves, per_class=per_class, per_class_protocol=protocol if per_class else "",
+        sweep=sweep, examples=examples, relevance_protocol=protocol)
+
+
+def report_from_prepared(pipeline, prep, out_dir: str | Path, sweep=None, sample: int = 12, **options) -> Path:
+    """Write the HTML report of ``prepare()``'s output into ``out_dir``; returns ``out_dir/index.html``.
+
+    Example:
+        >>> prep = prepare(pipe, dataset, directions=("text_to_image",))  # doctest: +SKIP
+        >>> report_from_prepared(pipe, prep, "report/")  # doctest: +SKIP
+    """
+    return write_report(report_data_from_prepared(pipeline, prep, sweep, sample, **options), out_dir)
+
+
+def sweep_for(prep, normalization: str, top_k: int, alphas: Sequence[float] | None = None):
+    """The alpha sweep (a ``SweepResult``) over prepared candidates at one normalisation."""
+    from ..pipeline.evaluate import SweepResult, score
+
+    alphas = [round(i * 0.05, 2) for i in range(21)] if alphas is None else [float(a) for a in alphas]
+    table: dict[str, dict[str, list[float]]] = {}
+    coarse: dict[str, dict[str, float]] = {}
+    for alpha in alphas:
+        for protocol, stages in score(prep, alpha, normalization, top_k)["text_to_image"].items():
+            row = table.setdefault(protocol, {f"R@{k}": [] for k in prep.ks})
+            for k in prep.ks:
+                row[f"R@{k}"].append(float(stages["reranked"].recalls[k]))
+            coarse[protocol] = {f"R@{k}": float(stages["coarse"].recalls[k]) for k in prep.ks}
+    return SweepResult(alphas, table, coarse)
+
+
+def write_evaluation_report(pipeline, dataset, out_dir: str | Path, ks: Sequence[int] = (1, 5, 10),
+                            progress: Callable[[str, int], Callable[[int], None]] | None = None,
+                            sample: int = 12) -> Path:
+    """``cgrs evaluate --report DIR``: prepare text-to-image (the stores make this cheap after an
+    evaluation), sweep alpha at the fusion's normalisation, and write the report."""
+    from ..fusion.calibration import resolve_fusion
+    from ..pipeline.evaluate import prepare
+
+    prep = prepare(pipeline, dataset, ks, progress or (lambda _l, _t: (lambda _n: None)), directions=("text_to_image",))
+    fusion = resolve_fusion(pipeline.config, pipeline.captioner, pipeline.encoder.id, pipeline.text_encoder.id)
+    sweep = sweep_for(prep, fusion.normalization, pipeline.config.top_k)
+    return report_from_prepared(pipeline, prep, out_dir, sweep, sample, fusion=fusion)

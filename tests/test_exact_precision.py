@@ -1,0 +1,173 @@
+"""The `exact` index in reduced precision is still exact: every scan precision returns the top-k of a
+numpy float64 oracle (score = float32 of the float64 dot product, equal scores the higher gallery row
+first), on galleries built to break a bf16 scan: near-ties at the k-th place, duplicate rows, zero
+rows, a zero query, a gallery smaller than a block or a group, k larger than the gallery. The
+fallback to fp32 is exercised and seen to trigger, and the stated error bound holds on real products.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from cgrs.errors import DataError
+from cgrs.index import INDEXES, ExactIndex, exact_search
+from cgrs.index.exact import GROUP, _bound, cpu_features, prepare_gallery, resolve_precision
+
+K = 10
+PRECISIONS = ["bf16", "fp32"]
+
+
+def unit(x: np.ndarray) -> np.ndarray:
+    return (x / np.linalg.norm(x, axis=1, keepdims=True)).astype(np.float32)
+
+
+def oracle(queries: np.ndarray, gallery: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """float64 products rounded to float32; order: score descending, then gallery row descending."""
+    if isinstance(gallery, list):
+        gallery = np.concatenate(gallery)
+    scores = (np.asarray(queries, np.float64) @ np.asarray(gallery, np.float64).T).astype(np.float32)
+    rows = np.arange(scores.shape[1])
+    order = np.stack([np.lexsort((-rows, -s))[:k] for s in scores])
+    return np.take_along_axis(scores, order, axis=1), order
+
+
+def check(queries, gallery, k=K, **options):
+    stats: dict = {}
+    scores, rows = exact_search(queries, gallery, k, stats=stats, **options)
+    ref_scores, ref_rows = oracle(queries, gallery, k)
+    np.testing.assert_array_equal(rows, ref_rows)
+    np.testing.assert_array_equal(scores, ref_scores)
+    return stats
+
+
+def near_ties(n: int = 6000, d: int = 64, n_queries: int = 8, seed: int = 0):
+    """Per query, 40 rows whose scores are 0.5 + j * 3e-5 (within the bf16 error, far apart in fp32)
+    straddling the k-th place, on a random background scoring below 0.45."""
+    rng = np.random.default_rng(seed)
+    queries = unit(rng.standard_normal((n_queries, d)))
+    gallery = unit(rng.standard_normal((n, d)))  # background: |score| is about 1/sqrt(d) = 0.125
+    slots = rng.permutation(n)[: n_queries * 40].reshape(n_queries, 40)
+    for q, rows in enumerate(slots):
+        target = 0.5 + 3e-5 * rng.permutation(40)
+        other = rng.standard_normal((40, d))
+        other -= np.outer(other @ queries[q], queries[q])
+        other = other / np.linalg.norm(other, axis=1, keepdims=True)
+        gallery[rows] = (target[:, None] * queries[q] + np.sqrt(1 - target[:, None] ** 2) * other).astype(np.float32)
+    return queries, gallery
+
+
+@pytest.mark.parametrize("precision", PRECISIONS)
+def test_near_ties_at_the_kth_place(precision):
+    queries, gallery = near_ties()
+    stats = check(queries, gallery, precision=precision)
+    assert stats["precision"] == precision
+    # blocks and batches of every shape give the same answer
+    check(queries, gallery, precision=precision, query_batch=3, gallery_block=100)
+    check(queries, [gallery[:1], gallery[1:2500], gallery[2500:]], precision=precision, gallery_block=777)
+
+
+@pytest.mark.parametrize("precision", PRECISIONS)
+def test_duplicate_rows_tie_to_the_higher_row(precision):
+    rng = np.random.default_rng(1)
+    gallery = unit(rng.standard_normal((3000, 32)))
+    queries = unit(rng.standard_normal((6, 32)))
+    best = unit(queries + 0.05 * rng.standard_normal(queries.shape))
+    # query q's best row appears 25 times at scattered positions: the k best are its 10 highest copies
+    for q in range(len(queries)):
+        gallery[rng.choice(3000, 25, replace=False)] = best[q]
+    stats = check(queries, gallery, precision=precision)
+    scores, rows = exact_search(queries, gallery, K, precision=precision)
+    assert np.all(scores[:, 0] == scores[:, K - 1]) and np.all(np.diff(rows, axis=1) < 0)
+    assert stats["fallback_alone"] == 0
+
+
+@pytest.mark.parametrize("precision", PRECISIONS)
+def test_zero_rows_and_zero_query(precision):
+    rng = np.random.default_rng(2)
+    base = unit(rng.standard_normal((2000, 16)))
+    queries = unit(rng.standard_normal((4, 16)))
+    base = unit(base - (np.abs(base @ queries[0]) + 0.1)[:, None] * queries[0])  # query 0 sees only scores < 0 ...
+    zeros = 9000  # more tied groups than the default cap (256 groups of 32): the bound cannot certify them
+    gallery = np.concatenate([base[:700], np.zeros((zeros, 16), np.float32), base[700:]])
+    all_queries = np.concatenate([queries, np.zeros((1, 16), np.float32)])  # ... and a zero query
+    stats = check(all_queries, gallery, precision=precision)
+    scores, rows = exact_search(all_queries, gallery, K, precision=precision)
+    assert rows[-1].tolist() == list(range(len(gallery) - 1, len(gallery) - 1 - K, -1))  # all ties: highest rows
+    assert set(rows[0].tolist()) <= set(range(700, 700 + zeros)) and np.all(scores[0] == 0)  # the zero rows, tied at 0
+    assert stats["fallback_fp32" if precision == "bf16" else "fallback_alone"] >= 1
+
+
+@pytest.mark.parametrize("precision", PRECISIONS)
+def test_small_galleries_and_k_beyond_the_gallery(precision):
+    rng = np.random.default_rng(3)
+    queries = unit(rng.standard_normal((5, 24)))
+    for n in (1, GROUP - 3, GROUP, GROUP + 5, 300):
+        gallery = unit(rng.standard_normal((n, 24)))
+        check(queries, gallery, k=min(K, n), precision=precision)  # smaller than a block (and a group)
+        scores, rows = exact_search(queries, gallery, 50, precision=precision)
+        assert rows.shape == (5, min(n, 50))
+        np.testing.assert_array_equal(rows, oracle(queries, gallery, min(n, 50))[1])
+
+
+def test_fallback_triggers_and_stays_exact():
+    """A cap of one group per query cannot certify anything: every query falls back to fp32, then
+    scans alone, and the answer is still the oracle's."""
+    queries, gallery = near_ties(n=3000, n_queries=5, seed=4)
+    stats = check(queries, gallery, precision="bf16", max_candidates=1)
+    assert stats["fallback_fp32"] == len(queries)
+    assert stats["fallback_alone"] >= 1
+    stats = check(queries, gallery, precision="bf16")  # the default cap certifies these in bf16
+    assert stats["fallback_fp32"] == 0
+
+
+def test_bound_holds_on_real_products():
+    """The stated bound |bf16 scan score - q.g| <= A + B|a| on unit and unnormalised vectors."""
+    rng = np.random.default_rng(5)
+    for scale in (1.0, 37.0):
+        gallery = (unit(rng.standard_normal((4000, 256))) * rng.uniform(0.5, 1.5, (4000, 1)) * scale).astype(np.float32)
+        queries = unit(rng.standard_normal((64, 256)))
+        gal = prepare_gallery(gallery, "bf16")
+        q32 = torch.from_numpy(queries)
+        a_bound, b_bound = _bound(q32.double(), q32.bfloat16(), gal, "bf16")
+        approx = (q32.bfloat16() @ gal.scan.T).double()
+        exact = torch.from_numpy(queries.astype(np.float64) @ gallery.astype(np.float64).T)
+        error = (approx - exact).abs()
+        limit = a_bound[:, None] + b_bound * approx.abs()
+        assert bool((error <= limit).all())
+        assert float((error / limit).max()) > 0.05  # and it is not vacuous
+
+
+def test_index_precision_option_and_memory_mapped_gallery(tmp_path):
+    queries, gallery = near_ties(n=5000, n_queries=6, seed=6)
+    path = tmp_path / "g.npy"
+    np.save(path, gallery)
+    mapped = np.load(path, mmap_mode="r")
+    results = {}
+    for precision in ("auto", "bf16", "fp32"):
+        index = INDEXES.create("exact", precision=precision)
+        index.build(mapped)
+        assert index.size == len(gallery) and index.describe()["precision"] in ("bf16", "fp32")
+        assert isinstance(index._gallery.shards[0], np.memmap)  # the fp32 rows stay memory-mapped
+        if index.precision == "bf16":
+            assert index._gallery.scan.dtype == torch.bfloat16 and index._gallery.nbytes_scan == gallery.nbytes // 2
+        results[precision] = index.search(queries, K)
+    for precision in ("bf16", "fp32"):
+        np.testing.assert_array_equal(results[precision][1], oracle(queries, gallery, K)[1])
+        np.testing.assert_array_equal(results[precision][0], results["auto"][0])
+    one = ExactIndex(precision="bf16")
+    one.build(gallery)
+    for q in range(len(queries)):  # one query at a time: the wide-block path
+        np.testing.assert_array_equal(one.search(queries[q], K)[1][0], results["fp32"][1][q])
+
+
+def test_precision_names_and_cpu_detection():
+    features = cpu_features()
+    assert set(features) == {"capability", "flags", "native_bf16"}
+    assert resolve_precision("auto") == ("bf16" if features["native_bf16"] else "fp32")
+    assert resolve_precision("fp32") == "fp32"
+    with pytest.raises(DataError, match="precision"):
+        ExactIndex(precision="int4")  # type: ignore[arg-type]
+    with pytest.raises(DataError, match="NaN"):
+        exact_search(np.full((1, 4), np.nan, np.float32), np.eye(4, dtype=np.float32), 2)

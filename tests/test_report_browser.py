@@ -1,0 +1,100 @@
+"""The HTML report for real: ``cgrs evaluate --report DIR`` with the embedded default on 24 demo images,
+then the page in headless Chromium (it renders, every image loads, no console errors).
+
+A screenshot goes to the test's tmp folder, and to docs/report.png with CGRS_UPDATE_SCREENSHOT=1.
+"""
+
+from __future__ import annotations
+
+import os
+from html.parser import HTMLParser
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+CHROMIUM = Path("/usr/bin/chromium")
+CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                 "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+REPO = Path(__file__).resolve().parents[1]
+
+pytestmark = pytest.mark.slow  # embeds 24 images with the 4-view lite encoder, captions them, renders
+
+
+@pytest.fixture(scope="module")
+def report_dir(small_gallery, tmp_path_factory) -> Path:
+    from cgrs.cli import app
+
+    root = tmp_path_factory.mktemp("report")
+    out = root / "report"
+    args = ["evaluate", "--data", str(small_gallery), "--t2i-only", "--cache-dir", str(root / "cache"),
+            "--device", "cpu", "--report", str(out)]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    assert (out / "index.html").is_file()
+    return out
+
+
+class _Images(HTMLParser):
+    def __init__(self) -> None:
+        super().__init__()
+        self.src: list[str] = []
+
+    def handle_starttag(self, tag, attrs):
+        if tag == "img":
+            self.src.append(dict(attrs)["src"])
+
+
+def test_evaluate_report_content(report_dir, small_gallery):
+    from cgrs.data import read_captions_jsonl
+
+    text = (report_dir / "index.html").read_text(encoding="utf-8")
+    parser = _Images()
+    parser.feed(text)
+    assert all((report_dir / src).is_file() for src in parser.src)
+    for name in ("recall_curves.png", "per_class.png", "alpha_sweep.png"):
+        assert name in parser.src
+    ids = {image.image_id for image in read_captions_jsonl(small_gallery).images}
+    assert text.count('class="query"') == 12
+    shown = [src for src in parser.src if src.startswith("thumbs/")]
+    assert shown and all(any(src.startswith(f"thumbs/{i}-") for i in ids) for src in shown)
+    assert "Alpha from:" in text and ("calibrated:" in text or "paper default" in text)
+    assert "reranked top-5" in text and "coarse top-5" in text and "relevant" in text
+    assert "Recall per class (strict protocol)" in text
+
+
+@pytest.mark.browser
+@pytest.mark.skipif(not CHROMIUM.exists(), reason=f"Chromium not found at {CHROMIUM}: install it with "
+                    "`apt-get update && apt-get install -y chromium` (or `make chromium`)")
+def test_report_renders_in_chromium(report_dir, tmp_path):
+    sync_api = pytest.importorskip("playwright.sync_api")
+    with sync_api.sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS, headless=True)
+        page = browser.new_page(viewport={"width": 1280, "height": 900})
+        errors: list[str] = []
+        page.on("pageerror", lambda exc: errors.append(str(exc)))
+        page.on("console", lambda msg: errors.append(msg.text) if msg.type == "error" else None)
+        failed: list[str] = []
+        page.on("requestfailed", lambda request: failed.append(request.url))
+        page.goto((report_dir / "index.html").as_uri())
+        page.wait_for_load_state("load")
+        page.wait_for_function("Array.from(document.images).every(i => i.complete)", timeout=60_000)
+        widths = page.eval_on_selector_all("img", "imgs => imgs.map(i => [i.getAttribute('src'), i.naturalWidth])")
+        assert len(widths) > 20
+        assert [src for src, width in widths if not width > 0] == []
+        assert page.locator(".query").count() == 12
+        assert page.locator(".cand.rel").count() >= 1     # relevant images are marked
+        assert page.inner_text("h1").startswith("cgrs report")
+        shot = tmp_path / "report.png"
+        page.screenshot(path=str(shot), full_page=False)
+        assert shot.stat().st_size > 20_000
+        if os.environ.get("CGRS_UPDATE_SCREENSHOT") == "1":   # refresh the docs picture on purpose only
+            from PIL import Image
+
+            page.set_viewport_size({"width": 1280, "height": 1800})
+            page.screenshot(path=str(shot), full_page=False)
+            Image.open(shot).convert("RGB").quantize(256, method=Image.Quantize.MEDIANCUT, dither=Image.Dither.NONE) \
+                .save(REPO / "docs" / "report.png", optimize=True)
+        browser.close()
+    assert not errors, errors
+    assert not failed, failed
