@@ -16,7 +16,7 @@ $(STAMP): requirements.txt pyproject.toml
 setup: $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/cgrs demo
+	$(BIN)/cgrs demo --cache-dir .cgrs-cache
 
 # Debian's Chromium for the browser test (root on these machines; skipped quietly elsewhere).
 chromium:

@@ -203,9 +203,8 @@ def test_identical_reference_images_are_all_left_out(captioner):
     if not twins:
         pytest.skip("the shipped reference set has no identical images")
     group = twins[0]
+    assert captioner._rows_of_key[ref.keys[group[0]]] == set(group)   # both rows are the image's own
     outside = {c for row, caps in enumerate(ref.image_captions) if row not in group for c in caps}
     number = {text: i for i, text in enumerate(ref.captions)}
     text = captioner.caption_embeddings(ref.image_emb[group[:1]], [ref.keys[group[0]]])[0]
     assert all(number[line] in outside for line in text.split("\n"))
-    assert captioner.caption_embeddings(ref.image_emb[group[:1]], ["not-a-key"])[0] != text or \
-        all(number[line] in outside for line in text.split("\n"))

@@ -171,3 +171,34 @@ def test_truncated_or_garbage_store_says_how_to_recover_and_repair_keeps_what_is
             store.put("cap", "ph", CaptionOutcome("new", text="works again"))
         code, out, _ = _run_main(["captions", "check", "--store", str(db)], capsys)
         assert code == 0 and "is intact" in out
+
+
+def test_read_only_store_serves_captions_and_refuses_writes_before_any_work(tmp_path, demo_dir):
+    from cgrs.captioners.store import CaptionStoreError
+    from cgrs.errors import CgrsError
+
+    images = _images(tmp_path, demo_dir, 3)
+    path = tmp_path / "prebuilt" / "captions.sqlite"
+    with CaptionStore(path) as store:
+        run_captioner(Flaky(), images[:2], store)
+    before = path.read_bytes()
+    with CaptionStore(path, read_only=True) as store:
+        assert store.read_only and store.get(images[0].key, "test-flaky", prompt_hash("describe")) == "caption " + images[0].image_id
+        assert run_captioner(Flaky(), images[:2], store).cached == 2  # a search that finds everything works
+        flaky = Flaky()
+        with pytest.raises(CgrsError, match="1 images need captions .* is read-only"):
+            run_captioner(flaky, images, store)
+        assert flaky.asked == []
+        with pytest.raises(CaptionStoreError, match="read-only"):
+            store.put("test-flaky", prompt_hash("describe"), CaptionOutcome("k", text="t"))
+    assert path.read_bytes() == before
+    with CaptionStore(tmp_path / "nothing" / "captions.sqlite", read_only=True) as empty:
+        assert empty.count() == 0 and empty.missing(["k"], "c", "p") == ["k"]
+    assert not (tmp_path / "nothing").exists()
+    if os.geteuid() != 0:  # permissions do not bind root
+        path.parent.chmod(0o555)
+        try:
+            with CaptionStore(path) as store:
+                assert store.read_only and store.count() == 2
+        finally:
+            path.parent.chmod(0o755)

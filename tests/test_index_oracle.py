@@ -172,7 +172,7 @@ def _demo(n: int = 30) -> list[GalleryImage]:
 
 @pytest.mark.parametrize("name", EXACT + APPROX)
 def test_pipeline_coarse_scores_are_cosines(tmp_path, name):
-    from cgrs.pipeline.core import load_images
+    from cgrs.data.loader import load_images
 
     images = _demo()
     pipe = Pipeline(PipelineConfig(encoder="oracle-raw", index=name, cache_dir=tmp_path))

@@ -223,6 +223,26 @@ def _read_only_runner(cache: Path) -> list[str] | None:
     return ["unshare", "-m", "sh", "-c", script, "sh"]
 
 
+def test_a_command_that_stores_refuses_a_read_only_cache(tmp_path):
+    cache = tmp_path / "cache"
+    (cache / "embeddings").mkdir(parents=True)
+    prefix = _read_only_runner(cache)
+    if prefix is None:
+        pytest.skip("no way to mount the cache read-only here")
+    if not prefix:
+        for path in [cache, *cache.rglob("*")]:
+            path.chmod(0o555)
+    gallery = _folder(tmp_path / "g", FEW[:1])
+    index = subprocess.run(prefix + [sys.executable, "-m", "cgrs", "index", "--data", str(gallery), "--cache-dir", str(cache)],
+                           capture_output=True, text=True, env=dict(os.environ, OMP_NUM_THREADS="1"), timeout=600)
+    assert index.returncode == 2 and "Traceback" not in index.stderr, index.stderr
+    assert index.stderr.strip().splitlines()[-1].startswith(f"error: --cache-dir {cache}: cannot write in {cache}")
+    if not prefix:
+        for path in [cache, *cache.rglob("*")]:
+            path.chmod(0o755)
+    assert _tree(cache) == ["embeddings"]
+
+
 def _caption_store_opens_read_only() -> bool:
     import inspect
 
@@ -263,12 +283,35 @@ def test_a_read_only_prebuilt_cache_serves_search(tmp_path):
                           capture_output=True, text=True, env=env, timeout=600)
     assert more.returncode == 2 and "Traceback" not in more.stderr, more.stderr
     assert "is read-only and lacks 1 vector(s)" in more.stderr.strip().splitlines()[-1]
-    # a command that must store refuses a read-only cache up front
-    index = subprocess.run(prefix + cgrs + ["index", "--data", str(gallery), "--cache-dir", str(cache)],
-                           capture_output=True, text=True, env=env, timeout=600)
-    assert index.returncode == 2 and f"--cache-dir {cache}: cannot write" in index.stderr.strip().splitlines()[-1]
 
     if not prefix:
         for path in [cache, *cache.rglob("*")]:
             path.chmod(path.stat().st_mode | 0o200)
     assert {p: p.read_bytes() for p in cache.rglob("*") if p.is_file()} == files  # not a byte changed
+
+
+def test_an_embedding_store_opened_read_only_serves_and_writes_nothing(tmp_path):
+    import numpy as np
+
+    from cgrs.errors import DataError
+    from cgrs.index import EmbeddingStore
+
+    vectors = np.eye(4, dtype=np.float32)
+    EmbeddingStore(tmp_path, "enc").put(["a", "b", "c", "d"], vectors)
+    files = _tree(tmp_path)
+    store = EmbeddingStore(tmp_path, "enc", read_only=True, mmap_min_bytes=1)
+    assert store.read_only and len(store) == 4
+    np.testing.assert_array_equal(store.matrix(["d", "a"]), vectors[[3, 0]])  # no gallery file assembled
+
+    def compute(_positions):
+        raise AssertionError("a read-only store must refuse before computing")
+
+    with pytest.raises(DataError, match=r"is read-only and lacks 1 vector\(s\)"):
+        store.fill(["a", "e"], compute)
+    with pytest.raises(DataError, match="is read-only"):
+        store.put(["e"], vectors[:1])
+    assert store.fill(["a", "b"], compute) == 0  # nothing missing: nothing to refuse
+    assert _tree(tmp_path) == files
+    # a folder that cannot be created (here under /proc) opens as an empty read-only store
+    nowhere = EmbeddingStore(Path("/proc/cgrs-no-such-place"), "enc")
+    assert nowhere.read_only and len(nowhere) == 0 and nowhere.missing(["a"]) == ["a"]

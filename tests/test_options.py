@@ -79,7 +79,7 @@ def test_arguments_are_checked():
         ENCODERS.validate("hf")
     with pytest.raises(DataError, match="captioner 'transformers' needs"):
         CAPTIONERS.validate("transformers")
-    with pytest.raises(UnknownBackendError, match=r"unknown encoder backend 'clip' \(from flag\); known: "):
+    with pytest.raises(UnknownBackendError, match=r"unknown encoder backend 'clip'; known: .*lite.* \(from flag\)$"):
         ENCODERS.validate("clip", source={"*": "flag"})
 
 
@@ -188,7 +188,7 @@ CLI_CASES = [
     ("search-rescorer-file", ["search", "boats", "--rescorer", "geotext-itm:x.pth"],
      '[pipeline.rescorer_options]\ntoken_cache = -1\n', ["rescorer 'geotext-itm' option token_cache: must be >= 0", "config file"]),
     ("search-unknown-backend-flag", ["search", "boats", "--captioner", "gpt"], "",
-     ["unknown captioner backend 'gpt' (from flag)", "known: openai"]),
+     ["unknown captioner backend 'gpt'; known: openai", "(from flag)"]),
 ]
 
 
@@ -207,7 +207,7 @@ def test_cli_bad_option_exits_2_with_one_line_before_any_work(tmp_path, args, to
     (["--set", "epoch=5"], "", ["trainer 'lite': unknown option 'epoch' (from flag --set)", "epochs"]),
     ([], "[train]\nlearning_rate = 0.1\n", ["trainer 'lite': unknown option 'learning_rate' (from config file", "lr"]),
     (["--model", "geotext", "--set", "model_config=3"], "", ["trainer 'geotext' option model_config: expected text"]),
-    (["--model", "clip"], "", ["unknown trainer backend 'clip' (from flag --model)"]),
+    (["--model", "clip"], "", ["unknown trainer backend 'clip'; known: geotext, lite (from flag --model)"]),
 ])
 def test_train_fields_are_checked_before_training(tmp_path, args, toml, fragments):
     extra = ["--config", str(_config(tmp_path, toml))] if toml else []

@@ -223,8 +223,8 @@ class Registry(Generic[T]):
         found = self._backends.get(name)
         if found is None:
             where = _where(source, None)
-            raise UnknownBackendError(f"unknown {self.role} backend {spec!r}{f' (from {where})' if where else ''}; "
-                                      f"known: {', '.join(self.names()) or 'none'}")
+            raise UnknownBackendError(f"unknown {self.role} backend {spec!r}; known: {', '.join(self.names()) or 'none'}"
+                                      f"{f' (from {where})' if where else ''}")
         return found
 
     @staticmethod

@@ -111,6 +111,9 @@ def run_captioner(captioner: Captioner, images: Iterable[GalleryImage], store: C
 
     if not todo:
         return report
+    if store.read_only:  # say so before any work, not after the first caption
+        raise CgrsError(f"{len(todo)} images need captions by {captioner.id} but the caption store {store.path} is "
+                        f"read-only: pass a writable --cache-dir to caption them")
     started = time.time()
     try:
         if captioner.is_async:

@@ -19,6 +19,7 @@ import os
 import sqlite3
 import threading
 import time
+import urllib.parse
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable, Iterator
@@ -103,19 +104,56 @@ class StoredCaption:
     created_at: float
 
 
-class CaptionStore:
-    """Thread-safe handle on one SQLite caption database."""
+def _needs_read_only(path: Path) -> bool:
+    """Whether the store at ``path`` can only be read: its folder (where SQLite keeps the WAL) or the
+    file itself cannot be written (a read-only disk, no permission, a place such as /proc)."""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError:
+        return True
+    if not os.access(path.parent, os.W_OK):
+        return True
+    return path.exists() and not os.access(path, os.W_OK)
 
-    def __init__(self, path: str | Path) -> None:
+
+class CaptionStore:
+    """Thread-safe handle on one SQLite caption database.
+
+    Args:
+        path: the ``captions.sqlite`` file (created if missing).
+        read_only: open without writing anything (a prebuilt cache on a read-only disk, used for
+            search); None: read-only exactly when the file or its folder cannot be written. A
+            read-only store serves what it holds and refuses writes with one clear line; a missing
+            one reads as empty.
+
+    Example:
+        >>> store = CaptionStore(".cgrs-cache/captions.sqlite")  # doctest: +SKIP
+        >>> store.get_many(["<content hash>"], "openai:gpt-4o?max_tokens=256&...", "<prompt hash>")  # doctest: +SKIP
+    """
+
+    def __init__(self, path: str | Path, read_only: bool | None = None) -> None:
         self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.read_only = _needs_read_only(self.path) if read_only is None else read_only
+        if not self.read_only:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
         self._lock = threading.Lock()
         self._db = None
         try:
-            self._db = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None, timeout=30)
-            self._db.execute("PRAGMA journal_mode=WAL")
-            self._db.execute("PRAGMA synchronous=NORMAL")
-            self._db.executescript(SCHEMA)
+            if self.read_only and self.path.exists():
+                # immutable: nothing can change a file whose folder is read-only, and SQLite then
+                # needs no -wal/-shm beside it
+                frozen = "" if os.access(self.path.parent, os.W_OK) else "&immutable=1"
+                uri = f"file:{urllib.parse.quote(str(self.path.resolve()))}?mode=ro{frozen}"
+                self._db = sqlite3.connect(uri, uri=True, check_same_thread=False, isolation_level=None, timeout=30)
+                self._db.execute("SELECT COUNT(*) FROM sqlite_master").fetchone()
+            elif self.read_only:  # nothing stored yet: an empty store that reads as such
+                self._db = sqlite3.connect(":memory:", check_same_thread=False, isolation_level=None)
+                self._db.executescript(SCHEMA)
+            else:
+                self._db = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None, timeout=30)
+                self._db.execute("PRAGMA journal_mode=WAL")
+                self._db.execute("PRAGMA synchronous=NORMAL")
+                self._db.executescript(SCHEMA)
         except sqlite3.Error as exc:
             if self._db is not None:
                 self._db.close()
@@ -136,9 +174,15 @@ class CaptionStore:
                     raise
                 raise error from None
 
+    def _writable(self) -> None:
+        if self.read_only:
+            raise CaptionStoreError(f"caption store {self.path} is read-only (opened for reading only); captioning "
+                                    f"needs a writable copy: pass another --cache-dir, or make {self.path.parent} writable")
+
     @contextlib.contextmanager
     def _transaction(self) -> Iterator[sqlite3.Connection]:
         """One atomic write (BEGIN IMMEDIATE ... COMMIT): all of it lands, or none of it (a kill included)."""
+        self._writable()
         with self._locked():
             self._db.execute("BEGIN IMMEDIATE")
             try:
@@ -159,11 +203,14 @@ class CaptionStore:
         self.close()
 
     def remember_prompt(self, prompt_hash: str, prompt: str) -> None:
+        if self.read_only:  # the prompt's text is for people reading the store; never worth failing a search
+            return
         with self._locked():
             self._db.execute("INSERT OR IGNORE INTO prompts VALUES (?, ?)", (prompt_hash, prompt))
 
     def put(self, captioner_id: str, prompt_hash: str, outcome: CaptionOutcome, image_id: str | None = None) -> bool:
         """Commit one outcome. Returns True when a new caption was written (False: already there, or a failure)."""
+        self._writable()
         now = time.time()
         with self._locked():
             if outcome.ok:
@@ -350,6 +397,7 @@ class CaptionStore:
         if unknown:
             raise ValueError(f"unknown batch_files columns {sorted(unknown)}")
         fields["updated_at"] = time.time()
+        self._writable()
         with self._locked():
             self._db.execute(f"UPDATE batch_files SET {', '.join(f'{k}=?' for k in fields)} WHERE file_key=?",
                              (*fields.values(), file_key))

@@ -9,5 +9,5 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
     add_completion=False,
 )
-captions_app = typer.Typer(help="Inspect and export the caption store.", no_args_is_help=True)
+captions_app = typer.Typer(help="Inspect, export, import, check and repair the caption store.", no_args_is_help=True)
 app.add_typer(captions_app, name="captions")

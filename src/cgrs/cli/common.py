@@ -39,7 +39,7 @@ TopKOpt = Annotated[Optional[int], typer.Option("--top-k", help="candidates re-r
 AlphaOpt = Annotated[Optional[float], typer.Option("--alpha", help="weight of the coarse score (default 0.3)")]
 NormOpt = Annotated[Optional[str], typer.Option("--normalization", help="coarse-score normalisation: auto | none | minmax | zscore")]
 PoolingOpt = Annotated[Optional[str], typer.Option("--caption-pooling", help="whole | max (best line of a multi-line caption)")]
-CacheOpt = Annotated[Optional[Path], typer.Option("--cache-dir", help="where the embedding and caption stores live (default .cgrs-cache)")]
+CacheOpt = Annotated[Optional[Path], typer.Option("--cache-dir", help="where the embedding and caption stores live (default: CGRS_CACHE_DIR, else the user cache folder, e.g. ~/.cache/cgrs)")]
 DeviceOpt = Annotated[Optional[str], typer.Option("--device", help="cpu | cuda | cuda:1 ... (default: cuda when available)")]
 ExecutorOpt = Annotated[Optional[str], typer.Option("--executor", help="local | ray")]
 
@@ -103,7 +103,7 @@ def print_report(report) -> None:
                 table.add_row(protocol, stage, *[f"{r.recalls[k]:.2f}" for k in report.ks], f"{r.mean_recall:.2f}")
             if direction == "text_to_image" and protocol in report.ceiling:
                 c = report.ceiling[protocol]
-                table.add_row(protocol, "[dim]ceiling[/dim]", *[f"[dim]{c.get(f'R@{k}', 0):.2f}[/dim]" for k in report.ks], "")
+                table.add_row(protocol, "[dim]max. achievable[/dim]", *[f"[dim]{c.get(f'R@{k}', 0):.2f}[/dim]" for k in report.ks], "")
         out.print(table)
 
 

@@ -18,7 +18,7 @@ from __future__ import annotations
 import json
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Sequence
+from typing import Literal, Sequence
 
 import numpy as np
 from PIL import Image
@@ -118,49 +118,252 @@ def prepare_image(image: Image.Image, size: int = IMAGE_SIZE) -> np.ndarray:
     return ((x - 0.5) / 0.5).transpose(2, 0, 1)
 
 
+PRECISIONS = ("auto", "fp32", "bf16", "fp16")
+_TORCH_DTYPES = {"bf16": "bfloat16", "fp16": "float16"}
+
+
+def cpu_flags() -> frozenset[str]:
+    """This machine's CPU feature flags (``/proc/cpuinfo``; empty where it cannot be read)."""
+    try:
+        text = Path("/proc/cpuinfo").read_text(encoding="utf-8", errors="replace")
+    except OSError:
+        return frozenset()
+    for line in text.splitlines():
+        if line.startswith("flags"):
+            return frozenset(line.partition(":")[2].split())
+    return frozenset()
+
+
+def native_reduced_precisions(device: str = "cpu", flags: frozenset[str] | None = None) -> set[str]:
+    """Reduced precisions the device computes natively: a CUDA GPU both; a CPU ``bf16`` with
+    AVX-512-BF16 or AMX-BF16, ``fp16`` with AVX512-FP16 (oneDNN kernels), neither elsewhere."""
+    if str(device).startswith("cuda"):
+        return {"bf16", "fp16"}
+    import torch
+
+    if str(device) != "cpu" or not torch.backends.mkldnn.is_available():
+        return set()
+    flags = cpu_flags() if flags is None else flags
+    out = set()
+    if flags & {"avx512_bf16", "amx_bf16"}:
+        out.add("bf16")
+    if flags & {"avx512_fp16", "amx_fp16"}:
+        out.add("fp16")
+    return out
+
+
+@dataclass(frozen=True)
+class TowerPrecision:
+    """The compute precision of each tower; anything but fp32 changes the vectors, so it is in the id."""
+
+    image: str = "fp32"
+    text: str = "fp32"
+
+    @property
+    def tag(self) -> str:
+        """``""`` for fp32 throughout (the reference vectors), else ``+image-fp16+text-bf16``."""
+        return "" if self.image == self.text == "fp32" else f"+image-{self.image}+text-{self.text}"
+
+
+def resolve_precision(precision: str, device: str = "cpu", flags: frozenset[str] | None = None) -> TowerPrecision:
+    """The towers' precisions for a ``precision`` option on ``device``.
+
+    ``auto`` picks, per tower, the fastest precision that keeps every embedding within cosine 0.999 of
+    fp32 (bench/results/embed.md): the image tower in fp16 where it is native (bf16's 8-bit mantissa
+    misses that bar on EfficientNet's max-pooled maps), the text tower in bf16 where it is native (AMX
+    matmuls; cosine > 0.9999), else fp32. ``fp32`` / ``bf16`` / ``fp16`` force both towers.
+
+    Example: ``resolve_precision("auto", "cpu")`` -> ``TowerPrecision(image="fp16", text="bf16")`` on a
+    Sapphire Rapids Xeon, ``TowerPrecision()`` (fp32) on a CPU without them.
+    """
+    if precision not in PRECISIONS:
+        raise ModelLoadError(f"lite option precision: expected one of {', '.join(PRECISIONS)}, got {precision!r}")
+    if precision != "auto":
+        return TowerPrecision(precision, precision)
+    native = native_reduced_precisions(device, flags)
+    return TowerPrecision("fp16" if "fp16" in native else "fp32", "bf16" if "bf16" in native else "fp32")
+
+
+def torch_dtype(precision: str):
+    """``fp32`` / ``bf16`` / ``fp16`` -> the torch dtype."""
+    import torch
+
+    return getattr(torch, _TORCH_DTYPES.get(precision, "float32"))
+
+
+class FusedLite0:
+    """EfficientNet-Lite0 for inference: batch norms folded into the convolutions, each convolution fused
+    with its ReLU6 or residual add (oneDNN ``_convolution_pointwise`` on CPU, plain ops elsewhere),
+    channels-last, weights stored once in ``dtype``. Same function as the module (fp32: to rounding);
+    about a third of the memory passes of the eager module, which is what bounds a depthwise network."""
+
+    def __init__(self, model, dtype, device: str = "cpu") -> None:
+        import torch
+
+        self.dtype = dtype
+        self.use_mkldnn = str(device) == "cpu" and torch.backends.mkldnn.is_available()
+        self.stem = _FusedConv(model._conv_stem, model._bn0, dtype, True, device)
+        self.blocks = []
+        for block in model._blocks:
+            args = block._block_args
+            ops = [_FusedConv(block._expand_conv, block._bn0, dtype, True, device)] if args.expand_ratio != 1 else []
+            ops.append(_FusedConv(block._depthwise_conv, block._bn1, dtype, True, device))
+            project = _FusedConv(block._project_conv, block._bn2, dtype, False, device)
+            skip = block.id_skip and args.stride == 1 and args.input_filters == args.output_filters
+            self.blocks.append((ops, project, skip))
+        self.head = _FusedConv(model._conv_head, model._bn1, dtype, True, device)
+        if self.use_mkldnn:
+            try:  # a build without the fused op runs the plain path
+                self.stem(torch.zeros((1, 3, 8, 8), dtype=dtype).contiguous(memory_format=torch.channels_last), fused=True)
+            except (RuntimeError, AttributeError):
+                self.use_mkldnn = False
+
+    def stage_maps(self, x, wanted: set[str]) -> dict:
+        """The feature maps of the ``wanted`` stages (``r3`` ... ``r6``) for an NCHW float batch."""
+        import torch
+
+        fused = self.use_mkldnn
+        x = self.stem(x.to(dtype=self.dtype, memory_format=torch.channels_last), fused=fused)
+        maps = {}
+        for idx, (ops, project, skip) in enumerate(self.blocks):
+            y = x
+            for op in ops:
+                y = op(y, fused=fused)
+            x = project(y, add=x if skip else None, fused=fused)
+            stage = _STAGE_ENDS.get(idx)
+            if stage in wanted:
+                maps[stage] = x
+        if "r6" in wanted:
+            maps["r6"] = self.head(x, fused=fused)
+        return maps
+
+
+class _FusedConv:
+    """One folded convolution (+ ReLU6 or + residual); TensorFlow "same" padding kept exact."""
+
+    def __init__(self, conv, bn, dtype, relu6: bool, device: str) -> None:
+        import torch
+        from torch import nn
+
+        scale = bn.weight / torch.sqrt(bn.running_var + bn.eps)
+        weight = conv.weight * scale.reshape(-1, 1, 1, 1)
+        bias = bn.bias - bn.running_mean * scale if conv.bias is None else bn.bias + (conv.bias - bn.running_mean) * scale
+        self.weight = weight.to(device=device, dtype=dtype).contiguous(memory_format=torch.channels_last)
+        self.bias = bias.to(device=device, dtype=dtype)
+        self.stride, self.groups, self.relu6 = list(conv.stride), conv.groups, relu6
+        pad = conv.static_padding.padding if isinstance(conv.static_padding, nn.ZeroPad2d) else (0, 0, 0, 0)
+        left, right, top, bottom = pad
+        symmetric = left == right and top == bottom
+        self.pre_pad = None if symmetric else tuple(pad)          # stride 2: one more row/column after
+        self.padding = [top, left] if symmetric else [0, 0]
+
+    def __call__(self, x, add=None, fused: bool = True):
+        import torch
+        from torch.nn import functional as F
+
+        if self.pre_pad is not None:
+            x = F.pad(x, self.pre_pad)
+        if fused:
+            op = torch.ops.mkldnn._convolution_pointwise
+            if add is not None:
+                return op.binary(x, add, self.weight, self.bias, self.padding, self.stride, [1, 1], self.groups,
+                                 "add", None, None, [], None)
+            return op(x, self.weight, self.bias, self.padding, self.stride, [1, 1], self.groups,
+                      "hardtanh" if self.relu6 else "none", [0.0, 6.0] if self.relu6 else [], "")
+        y = F.conv2d(x, self.weight, self.bias, self.stride, self.padding, 1, self.groups)
+        if add is not None:
+            return y.add_(add)
+        return F.hardtanh_(y, 0.0, 6.0) if self.relu6 else y
+
+
+def prepare_images(images: Sequence[Image.Image], size: int = IMAGE_SIZE) -> np.ndarray:
+    """(n, 3, size, size) float32 network input (``prepare_image`` of each): what a loader thread
+    computes ahead of the forward passes."""
+    if not len(images):
+        return np.zeros((0, 3, size, size), dtype=np.float32)
+    return np.stack([prepare_image(im, size) for im in images])
+
+
 class ImageBackbone:
-    """Frozen EfficientNet-Lite0: the chosen pooled parts (see ``part_channels``) per dihedral view."""
+    """Frozen EfficientNet-Lite0: the chosen pooled parts (see ``part_channels``) per dihedral view.
+
+    ``precision`` ``fp32`` / ``fp16`` runs the folded, fused network (``FusedLite0``) in that dtype;
+    ``bf16`` runs the module under bf16 autocast, channels-last (see ``resolve_precision``). Pooling
+    is in fp32 whatever the precision. Anything but fp32 is named in ``spec``.
+    """
+
+    batch_size = 32   # images per forward (each view is one forward of the batch)
 
     def __init__(self, device: str | None = None, image_size: int = IMAGE_SIZE,
-                 parts: Sequence[str] = tuple(DEFAULT_IMAGE_PARTS)) -> None:
+                 parts: Sequence[str] = tuple(DEFAULT_IMAGE_PARTS), precision: str = "fp32") -> None:
+        import torch
+
         self.device = device or default_device()
         self.image_size = image_size
         self.parts = list(parts)
         self.dim = sum(part_channels(p) for p in self.parts)
-        self.spec = image_spec(image_size, self.parts)
+        if precision not in ("fp32", "bf16", "fp16"):
+            raise ModelLoadError(f"image backbone precision: expected fp32, bf16 or fp16, got {precision!r}")
+        self.precision = precision
+        self.spec = image_spec(image_size, self.parts) + ("" if precision == "fp32" else f"/{precision}")
         self.model = build_efficientnet_lite0(image_size).to(self.device)
+        self._wanted = {p.partition("_")[0] for p in self.parts}
+        if precision == "bf16":
+            self.model = self.model.to(memory_format=torch.channels_last)
+            self._fused = None
+        else:
+            self._fused = FusedLite0(self.model, torch_dtype(precision), self.device)
 
-    def _pooled(self, x):
-        import torch
-
+    def _module_maps(self, x) -> dict:
         model = self.model
-        wanted = {p.partition("_")[0] for p in self.parts}
         x = model._swish(model._bn0(model._conv_stem(x)))
         maps = {}
         for idx, block in enumerate(model._blocks):
             x = block(x)
             stage = _STAGE_ENDS.get(idx)
-            if stage in wanted:
+            if stage in self._wanted:
                 maps[stage] = x
-        if "r6" in wanted:
+        if "r6" in self._wanted:
             maps["r6"] = model._swish(model._bn1(model._conv_head(x)))
+        return maps
+
+    def _pooled(self, x):
+        """(n, dim) float32 pooled parts of an NCHW float32 batch."""
+        import torch
+
+        if self._fused is not None:
+            maps = self._fused.stage_maps(x, self._wanted)
+        else:
+            with torch.autocast(device_type=str(self.device).split(":")[0], dtype=torch.bfloat16):
+                maps = self._module_maps(x.contiguous(memory_format=torch.channels_last))
         out = []
         for name in self.parts:
             stage, _, pool = name.partition("_")
-            out.append(maps[stage].mean(dim=(2, 3)) if pool == "mean" else maps[stage].amax(dim=(2, 3)))
+            fmap = maps[stage]
+            out.append(fmap.mean(dim=(2, 3), dtype=torch.float32) if pool == "mean" else fmap.amax(dim=(2, 3)).float())
         return torch.cat(out, dim=1)
 
-    def features(self, images: Sequence[Image.Image], views: Sequence[int] = (0,), batch_size: int = 16) -> np.ndarray:
-        """(n, len(views), dim) float32 pooled features of each image under each dihedral view."""
+    def prepare(self, images: Sequence[Image.Image]) -> np.ndarray:
+        """``prepare_images`` at this backbone's size."""
+        return prepare_images(images, self.image_size)
+
+    def features(self, images: Sequence[Image.Image] | np.ndarray, views: Sequence[int] = (0,),
+                 batch_size: int | None = None) -> np.ndarray:
+        """(n, len(views), dim) float32 pooled features of each image under each dihedral view.
+
+        ``images`` are PIL images or the array ``prepare`` made of them."""
         import torch
 
+        pixels = images if isinstance(images, np.ndarray) else None
+        batch_size = batch_size or self.batch_size
         out = np.zeros((len(images), len(views), self.dim), dtype=np.float32)
         with torch.inference_mode():
             for start in range(0, len(images), batch_size):
-                batch = torch.from_numpy(np.stack([prepare_image(im, self.image_size)
-                                                   for im in images[start:start + batch_size]])).to(self.device)
+                chunk = (pixels[start:start + batch_size] if pixels is not None
+                         else self.prepare(images[start:start + batch_size]))
+                batch = torch.from_numpy(np.ascontiguousarray(chunk)).to(self.device)
                 for j, view in enumerate(views):
-                    out[start:start + len(batch), j] = self._pooled(dihedral(batch, view)).float().cpu().numpy()
+                    out[start:start + len(batch), j] = self._pooled(dihedral(batch, view)).cpu().numpy()
         return out
 
 
@@ -176,8 +379,12 @@ class TextBackbone:
     """
 
     def __init__(self, model_path: str | Path | None = None, device: str | None = None,
-                 max_length: int = TEXT_MAX_LENGTH) -> None:
+                 max_length: int = TEXT_MAX_LENGTH, precision: str = "fp32") -> None:
         from transformers import AutoModel, AutoTokenizer
+
+        if precision not in ("fp32", "bf16", "fp16"):
+            raise ModelLoadError(f"text backbone precision: expected fp32, bf16 or fp16, got {precision!r}")
+        self.precision = precision  # bf16 / fp16: matmuls under autocast; norms, softmax and pooling in fp32
 
         if model_path is None:
             from ..text.sentence import packaged_minilm_path
@@ -200,11 +407,14 @@ class TextBackbone:
         import torch
 
         out = np.zeros((len(texts), self.dim), dtype=np.float32)
+        autocast = torch.autocast(device_type=str(self.device).split(":")[0], dtype=torch_dtype(self.precision),
+                                  enabled=self.precision != "fp32")
         with torch.inference_mode():
             for start in range(0, len(texts), batch_size):
                 batch = self.tokenizer(list(texts[start:start + batch_size]), padding=True, truncation=True,
                                        max_length=self.max_length, return_tensors="pt").to(self.device)
-                result = self.model(**batch, output_hidden_states=True)
+                with autocast:
+                    result = self.model(**batch, output_hidden_states=True)
                 mask = batch["attention_mask"].unsqueeze(-1).float()
                 denom = mask.sum(1).clamp(min=1e-9)
                 last = result.last_hidden_state.float()
@@ -380,18 +590,27 @@ def load_heads(folder: Path, device: str = "cpu"):
 
 
 class LiteEncoder(DualEncoder):
-    """Frozen EfficientNet-Lite0 + frozen MiniLM with trained heads (see the module docstring)."""
+    """Frozen EfficientNet-Lite0 + frozen MiniLM with trained heads (see the module docstring).
 
-    image_batch_size = 16
+    ``precision`` (``auto`` | ``fp32`` | ``bf16`` | ``fp16``, see ``resolve_precision``) sets the towers'
+    compute precision; the heads run in fp32. The id names any precision but fp32
+    (``lite:default+image-fp16+text-bf16@<weights hash>``), so the embedding store never mixes them;
+    the weights hash after ``@`` is the same, which is what caption transfer matches.
+
+    Example: ``LiteEncoder(precision="fp32").encode_texts(["a beach"]).shape`` -> ``(1, 1024)``.
+    """
+
+    image_batch_size = 32
     text_batch_size = 256
 
-    def __init__(self, folder: str | Path | None = None, device: str | None = None) -> None:
+    def __init__(self, folder: str | Path | None = None, device: str | None = None, precision: str = "auto") -> None:
         self.folder = Path(folder) if folder else DEFAULT_LITE_DIR
         self.device = device or default_device()
+        self.precision = resolve_precision(precision, self.device)
         self.heads, self.config, digest = load_heads(self.folder, self.device)
         self.dim = self.config.out_dim
         name = "default" if self.folder.resolve() == DEFAULT_LITE_DIR.resolve() else self.folder.name
-        self.id = f"lite:{name}@{digest[:16]}"
+        self.id = f"lite:{name}{self.precision.tag}@{digest[:16]}"
         self._text_cols = part_slices(list(TEXT_PARTS), self.config.text_parts)
         self._image_backbone: ImageBackbone | None = None
         self._text_backbone: TextBackbone | None = None
@@ -399,13 +618,14 @@ class LiteEncoder(DualEncoder):
     @property
     def image_backbone(self) -> ImageBackbone:
         if self._image_backbone is None:
-            self._image_backbone = ImageBackbone(self.device, self.config.image_size, self.config.image_parts)
+            self._image_backbone = ImageBackbone(self.device, self.config.image_size, self.config.image_parts,
+                                                 precision=self.precision.image)
         return self._image_backbone
 
     @property
     def text_backbone(self) -> TextBackbone:
         if self._text_backbone is None:
-            self._text_backbone = TextBackbone(device=self.device)
+            self._text_backbone = TextBackbone(device=self.device, precision=self.precision.text)
         return self._text_backbone
 
     def embed_image_features(self, feats: np.ndarray) -> np.ndarray:
@@ -427,9 +647,14 @@ class LiteEncoder(DualEncoder):
         return l2_normalize(emb.cpu().numpy())
 
     def encode_images(self, images: Sequence[Image.Image]) -> np.ndarray:
-        if not images:
+        if not len(images):
             return np.zeros((0, self.dim), dtype=np.float32)
         return self.embed_image_features(self.image_backbone.features(images, self.config.views))
+
+    def prepare_images(self, images: Sequence[Image.Image]) -> np.ndarray:
+        """The network input of ``images`` (resized, scaled): ``encode_images`` takes it in their place.
+        A prefetching loader calls this in its threads (``cgrs.data.loader.prefetch``)."""
+        return prepare_images(images, self.config.image_size)
 
     def encode_texts(self, texts: Sequence[str]) -> np.ndarray:
         if not texts:
@@ -441,10 +666,13 @@ class LiteOptions(Options):
     """Options of ``lite`` / ``lite:<folder>``."""
 
     device: str | None = None
+    precision: Literal["auto", "fp32", "bf16", "fp16"] = "auto"
 
 
 @ENCODERS.register("lite", "embedded default: frozen EfficientNet-Lite0 + MiniLM with trained heads; lite:<folder> for another",
                    options=LiteOptions, argument="folder")
-def lite_encoder(folder: str | None = None, device: str | None = None) -> LiteEncoder:
-    """Embedded default: frozen EfficientNet-Lite0 + MiniLM with trained heads (``lite:<folder>`` for another)."""
-    return LiteEncoder(folder or None, device=device)
+def lite_encoder(folder: str | None = None, device: str | None = None,
+                 precision: Literal["auto", "fp32", "bf16", "fp16"] = "auto") -> LiteEncoder:
+    """Embedded default: frozen EfficientNet-Lite0 + MiniLM with trained heads (``lite:<folder>`` for another);
+    ``precision`` as in ``LiteEncoder`` (``--set 'encoder_options={precision="fp32"}'``-style options)."""
+    return LiteEncoder(folder or None, device=device, precision=precision)

@@ -33,7 +33,7 @@ class LocalExecutor(Executor):
         pass
 
     def embed(self, pipeline: Pipeline, images: Sequence[GalleryImage], progress: Progress | None = None) -> int:
-        from ..pipeline.core import load_images
+        from ..data.loader import load_images
 
         keys = [image.key for image in images]
 

@@ -124,7 +124,7 @@ class EmbedWorker:
 
     def __call__(self, batch: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         from ..data.dataset import GalleryImage
-        from ..pipeline.core import load_images
+        from ..data.loader import load_images
 
         images = [GalleryImage(str(i), Path(str(p))) for i, p in zip(batch["image_id"], batch["path"])]
         if self.encoder is None:

@@ -5,25 +5,33 @@ How a search runs (``exact_search``):
 1. **Scan.** Query batches are multiplied with gallery blocks in the *scan precision*: bf16 through
    torch's oneDNN matmul (AMX / AVX-512-BF16 tiles) where the CPU has native bf16, else fp32 (MKL).
    The gallery is kept once in bf16 beside the fp32 rows (``prepare_gallery``); a memory-mapped
-   gallery stays memory-mapped and is read block by block, never gathered into one array.
+   gallery stays memory-mapped and is read block by block, never gathered into one array. A single
+   bf16 query is scanned as a block-diagonal matrix product (``DIAG_ROWS`` copies of it against the
+   block viewed as rows of ``DIAG_ROWS`` gallery rows), not a matrix-vector one, which oneDNN runs
+   far below AMX speed. fp32 products run at full fp32 precision whatever torch's matmul setting.
 2. **Hierarchical selection.** A full top-k over the score matrix costs as much as the bf16 product
-   itself, so each block's columns are split into groups of ``GROUP`` and only the group maxima are
-   reduced (one cache-resident pass). A running k-th largest group maximum ``m_k`` per query gives a
-   threshold (below); only groups whose maximum reaches it are kept, with their scan scores.
+   itself, so each block's columns are split into strided groups of ``GROUP`` and only the group
+   maxima are reduced (one cache-resident pass, over the scores' bits as integers). 8k super-groups
+   (group index mod 8k) keep running maxima whose k-th largest is a lower bound of ``t_k``, the k-th
+   best scan score, without a top-k over the scores; only groups whose maximum reaches the threshold
+   (below) are kept, with their scan scores. The first block is wider, so the bound is tight early.
+   At the end the k-th largest kept group maximum, nearly ``t_k``, prunes the kept rows.
 3. **Certification.** With an error bound ``e(a) = A + B|a|`` on a scan score ``a`` (derivation
    below), the k-th best true score is at least ``lo = t_k - A - B|t_k|`` where ``t_k`` is the k-th
-   best scan score (and ``m_k <= t_k``). Any row whose scan score could still reach ``lo``
-   (``a + A + B|a| >= lo``) is a candidate; every other row is certainly outside the top-k.
+   best scan score (any lower bound of ``t_k`` may stand in for it, giving a lower ``lo``). Any row
+   whose scan score could still reach ``lo`` (``a + A + B|a| >= lo``) is a candidate; every other
+   row is certainly outside the top-k.
 4. **Re-score.** Candidates are re-scored from the fp32 rows with float64 sums; the score of a pair is
    ``float32(q . g)`` (the dot product correctly rounded up to a 1e-14 sum error), and the top-k is
    ordered by that score, equal scores the **higher gallery row first** (the GeoText-1652 / X-VLM
    evaluation order: argsort, then reversed). Every precision gives this same answer.
 5. **Fallback.** A query whose candidates exceed ``max_candidates`` groups (the bound cannot certify
    its k-th place: near-ties in bulk, duplicate or zero rows, a zero query) is scanned again in fp32,
-   whose bound is 2^16 times tighter; if even that cannot narrow it, it is scanned alone with no cap.
+   whose bound (about d u32 instead of u) is far tighter; if even that cannot narrow it, it is
+   scanned alone with no cap. ``stats`` reports how many queries fell back.
 
 Error bound (u = 2^-8, the unit roundoff of bf16 (8 significant bits, round to nearest even);
-u32 = 2^-24; x^ = bf16(x); dq = q^ - q, dg = g^ - g, computed exactly in float64):
+u32 = 2^-24; x^ = bf16(x); dq = q^ - q, dg = g^ - g, both exact in fp32 by Sterbenz's lemma):
 
 * input rounding: ``q^.g^ - q.g = q.dg + dq.g^``, so by Cauchy-Schwarz
   ``|q^.g^ - q.g| <= |q| |dg| + |dq| |g^|`` (the norms are measured, not assumed: |dg| ~ 0.4 u |g|);
@@ -64,9 +72,14 @@ PRECISIONS = ("auto", "bf16", "fp32")
 # A (query batch x gallery block) score tile of a few MB stays in the L2/L3 cache while its group
 # maxima are taken; bigger blocks only spill to memory.
 DEFAULT_QUERY_BATCH = 512
-DEFAULT_GALLERY_BLOCK = 4096
+DEFAULT_GALLERY_BLOCK = 8192
 # Columns per group of the hierarchical selection: a block's maxima are 1/GROUP of its scores.
 GROUP = 32
+# The first block of a bf16 scan is this many blocks wide: the bound it sets early decides how many
+# groups the later blocks keep (about k (1 + ln(n / first block)) per query).
+FIRST_BLOCK_SCALE = 4
+# A single bf16 query is scanned as DIAG_ROWS block-diagonal copies (a matrix product, not a matrix-vector one).
+DIAG_ROWS = 8
 # Super-groups per k of the running lower bound on t_k (the k-th best of their maxima); more = a
 # tighter bound (fewer kept groups), each refresh a top-k over this many values per query.
 SUPER_GROUPS_PER_K = 8
@@ -204,10 +217,15 @@ class PreparedGallery:
         """fp32 gallery rows by global index (across the shards), as one (len(index), dim) array.
         Reading scattered rows of a memory map faults in whole neighbourhoods of pages (the kernel's
         fault-around), so with ``release`` (default on) a memory-mapped shard's pages are handed back after."""
+        if len(self.shards) == 1:
+            out = np.take(self.shards[0], index, axis=0)
+            if release is None or release:
+                release_pages(self.shards[0])
+            return np.asarray(out, dtype=np.float32)
         which = np.searchsorted(self.offsets, index, side="right") - 1
         out = np.empty((len(index), self.dim), dtype=np.float32)
         for s in np.unique(which):
-            sel = slice(None) if len(self.shards) == 1 else which == s
+            sel = which == s
             part = index[sel] - self.offsets[s]
             if len(part):
                 out[sel] = self.shards[s][part]
@@ -245,20 +263,22 @@ def prepare_gallery(gallery: np.ndarray | Sequence[np.ndarray] | PreparedGallery
             for start in range(0, len(shard), block):
                 rows = shard[start:start + block]
                 g = _as_tensor(rows)
-                g64 = g.double()
-                norms = torch.linalg.vector_norm(g64, dim=1)
+                # fp32 norms (relative error < d u32 = 1.5e-5 at d = 256, far inside the bound's 2^-10
+                # safety factor); bf16(g) - g is exact in fp32 (Sterbenz: the two are within a factor 2)
+                norms = torch.linalg.vector_norm(g, dim=1)
                 if not torch.isfinite(norms).all():
                     bad = int(offset + start + torch.nonzero(~torch.isfinite(norms))[0, 0])
                     raise DataError(f"gallery row {bad} has a NaN or infinite value: re-embed that image")
                 max_norm = max(max_norm, float(norms.max()))
                 if precision == "bf16":
                     gb = g.bfloat16()
-                    gb64 = gb.double()
-                    max_scan = max(max_scan, float(torch.linalg.vector_norm(gb64, dim=1).max()))
-                    max_delta = max(max_delta, float(torch.linalg.vector_norm(gb64 - g64, dim=1).max()))
+                    gf = gb.float()
+                    max_scan = max(max_scan, float(torch.linalg.vector_norm(gf, dim=1).max()))
+                    max_delta = max(max_delta, float(torch.linalg.vector_norm(gf - g, dim=1).max()))
                     if scan is not None:
                         scan[offset + start:offset + start + len(gb)] = gb
-                del g, g64
+                    del gb, gf
+                del g
                 if release is None or release:
                     release_pages(rows)
     if precision == "fp32":
@@ -296,32 +316,37 @@ def _threshold(t: torch.Tensor, a: torch.Tensor, b: float) -> torch.Tensor:
 _INT_VIEW = {torch.bfloat16: torch.int16, torch.float32: torch.int32}
 
 
-def _group_maxima(scores: torch.Tensor, grid: torch.Tensor, lane: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Per group (float32): a lower value (a score of the group: its max, or for an all-negative group
-    its min) and an upper bound of its max. The max is taken over the scores' bits as integers, three
-    times faster than a float max; integer order is float order for non-negative floats, any
-    non-negative score beats every negative one, and an all-negative group is bounded above by 0."""
+def _group_maxima(scores: torch.Tensor, grid: torch.Tensor, lane: int) -> torch.Tensor:
+    """Per group, as float32, its maximum, or for an all-negative group its minimum: a score of the
+    group either way, and with ``_upper`` an upper bound of its maximum. The max is taken over the
+    scores' bits as integers, three times faster than a float max: integer order is float order for
+    non-negative floats, and any non-negative score beats every negative one."""
     if lane == 1:
-        m = scores.float()
-        return m, m
-    bits = grid.view(_INT_VIEW[scores.dtype]).amax(1)
-    lower = bits.view(scores.dtype).float()
-    return lower, torch.where(lower < 0, torch.zeros(()), lower)
+        return scores.float()
+    return grid.view(_INT_VIEW[scores.dtype]).amax(1).view(scores.dtype).float()
 
 
-def _segments(gal: PreparedGallery, block: int, use_scan: bool) -> list[tuple[int, int, int]]:
+def _upper(lower: torch.Tensor) -> torch.Tensor:
+    """An upper bound of a group's maximum from ``_group_maxima``: an all-negative group's is below 0."""
+    return torch.where(lower < 0, torch.zeros(()), lower)
+
+
+def _segments(gal: PreparedGallery, block: int, use_scan: bool, first: int | None = None) -> list[tuple[int, int, int]]:
     """(shard, start row in shard, width) of each scanned block; widths are multiples of GROUP except a
-    shard's (or the bf16 copy's) last remainder, scanned as its own narrow block."""
+    shard's (or the bf16 copy's) last remainder, scanned as its own narrow block. The very first block
+    may be wider (``first`` rows): the running bound it sets decides how much the next blocks keep."""
     parts = [(-1, gal.total)] if use_scan else [(i, len(s)) for i, s in enumerate(gal.shards)]
     out = []
     for shard, length in parts:
-        for start in range(0, length, block):
-            width = min(block, length - start)
+        start = 0
+        while start < length:
+            width = min(first if first and not out else block, length - start)
+            start += width
             main = width // GROUP * GROUP
             if main:
-                out.append((shard, start, main))
+                out.append((shard, start - width, main))
             if width > main:
-                out.append((shard, start + main, width - main))
+                out.append((shard, start - width + main, width - main))
     return out
 
 
@@ -339,7 +364,8 @@ def _scan(queries: np.ndarray, gal: PreparedGallery, k: int, precision: str, max
     qscan = q32.to(dtype)
     bound_a, bound_b = _bound(q64, qscan, gal, precision)
     use_scan = precision == "bf16" and gal.scan is not None
-    segments = _segments(gal, gallery_block, use_scan)
+    first = gallery_block * FIRST_BLOCK_SCALE if use_scan else None
+    segments = _segments(gal, gallery_block, use_scan, first)
     rows_max = min(n_q, query_batch)
     widest = max((w for *_, w in segments), default=1)
     buffer = torch.empty(rows_max * widest, dtype=dtype)
@@ -348,6 +374,12 @@ def _scan(queries: np.ndarray, gal: PreparedGallery, k: int, precision: str, max
         qb = qscan[qs:qs + query_batch]
         a_b = bound_a[qs:qs + query_batch]
         rq = len(qb)
+        diag = diag_out = None
+        if rq == 1 and dtype == torch.bfloat16:
+            diag = torch.zeros(DIAG_ROWS, DIAG_ROWS * dim, dtype=dtype)
+            for i in range(DIAG_ROWS):
+                diag[i, i * dim:(i + 1) * dim] = qb[0]
+            diag_out = torch.empty(widest, dtype=dtype)
         supers = torch.full((rq, n_super), -math.inf)
         failed = torch.zeros(rq, dtype=torch.bool)
         counts = torch.zeros(rq, dtype=torch.int64)
@@ -363,11 +395,20 @@ def _scan(queries: np.ndarray, gal: PreparedGallery, k: int, precision: str, max
                     tile = tile.to(dtype)
                 base = int(gal.offsets[shard]) + start
             scores = buffer[:rq * width].view(rq, width)
-            torch.matmul(qb, tile.T, out=scores)
+            if diag is not None and width % DIAG_ROWS == 0:
+                # one bf16 query: a matrix-vector product, which oneDNN runs far below AMX speed. As a
+                # product of DIAG_ROWS copies of the query (block-diagonal) with the block viewed as
+                # (width / DIAG_ROWS) rows of DIAG_ROWS gallery rows each, it is a matrix product
+                # (exact zeros add no rounding), reading the gallery once.
+                part = diag_out[:width].view(DIAG_ROWS, width // DIAG_ROWS)
+                torch.matmul(diag, tile.reshape(width // DIAG_ROWS, DIAG_ROWS * dim).T, out=part)
+                scores.view(width // DIAG_ROWS, DIAG_ROWS).copy_(part.T)
+            else:
+                torch.matmul(qb, tile.T, out=scores)
             lane = GROUP if width % GROUP == 0 else 1
             groups = width // lane
             grid = scores.view(rq, lane, groups)
-            lower, upper = _group_maxima(scores, grid, lane)
+            lower = _group_maxima(scores, grid, lane)
             # 8k super-groups (group index mod 8k, across all blocks): the k-th largest of their maxima
             # is the score of k distinct rows, so a lower bound on t_k, the k-th best scan score; it
             # tightens as blocks go by, and costs a top-k over 8k values, not over the scores. It is
@@ -379,7 +420,9 @@ def _scan(queries: np.ndarray, gal: PreparedGallery, k: int, precision: str, max
                 torch.maximum(supers[:, :groups - full], lower[:, full:], out=supers[:, :groups - full])
             if (step & (step + 1)) == 0 or step % 16 == 15:
                 thr = _threshold(torch.topk(supers, k, dim=1, sorted=False).values.min(1).values, a_b, bound_b)
-            keep = upper >= thr[:, None]
+                positive = bool((thr > 0).all())
+            # with every threshold above 0, a group's upper bound reaches it exactly when its max does
+            keep = (lower if positive else _upper(lower)) >= thr[:, None]
             qi, gj = keep.nonzero(as_tuple=True)
             if max_groups is not None and len(qi):
                 counts += torch.bincount(qi, minlength=rq)
@@ -388,8 +431,8 @@ def _scan(queries: np.ndarray, gal: PreparedGallery, k: int, precision: str, max
                     failed |= over
                     ok = ~failed[qi]
                     qi, gj = qi[ok], gj[ok]
-            if len(qi):  # kept: the group's scan scores, its first row and column stride, its max bounds
-                pool.append((qi, grid[qi, :, gj].float(), base + gj, groups, lower[qi, gj], upper[qi, gj]))
+            if len(qi):  # kept: the group's scan scores, its first row and column stride, its max or min
+                pool.append((qi, grid[qi, :, gj], base + gj, groups, lower[qi, gj]))
             del tile, scores
             if rows is not None and (release is None or release):
                 release_pages(rows)
@@ -429,9 +472,9 @@ def _finish(queries: np.ndarray, gal: PreparedGallery, k: int, a_b: torch.Tensor
     ok = ~failed[pq]
     thr = _threshold(_kth_largest(pq[ok], lower[ok], rq, k), a_b, b)
     cand_q, cand_r = [], []
-    for qi, vals, first, groups, _, upper in pool:
-        live = (upper >= thr[qi]) & ~failed[qi]
-        qi, vals, first = qi[live], vals[live], first[live]
+    for qi, vals, first, groups, low in pool:
+        live = (_upper(low) >= thr[qi]) & ~failed[qi]
+        qi, vals, first = qi[live], vals[live].float(), first[live]
         p, lane = (vals >= thr[qi][:, None]).nonzero(as_tuple=True)
         cand_q.append(qi[p])
         cand_r.append(first[p] + lane * groups)  # the strided group layout of the scanned block
@@ -448,10 +491,13 @@ def _rescore(queries: np.ndarray, gal: PreparedGallery, cq: np.ndarray, rows: np
     """float32 of the float64 dot product of each (query, row) pair, computed the same way for every
     pair (equal rows give equal scores)."""
     scores = np.empty(len(rows), dtype=np.float32)
+    order = np.argsort(rows, kind="stable")  # gallery order: neighbouring rows share pages and cache lines
+    rows, cq = rows[order], cq[order]
     step = 1 << 16
     for s in range(0, len(rows), step):
         v = gal.rows(rows[s:s + step], release)
-        scores[s:s + step] = np.einsum("ij,ij->i", v, queries[cq[s:s + step]], dtype=np.float64, casting="safe")
+        part = np.einsum("ij,ij->i", v, queries[cq[s:s + step]], dtype=np.float64, casting="safe")
+        scores[order[s:s + step]] = part
     return scores
 
 

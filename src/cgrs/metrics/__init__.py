@@ -26,8 +26,9 @@ DEFAULT_KS = (1, 5, 10)
 
 
 def _descending_key(scores: np.ndarray) -> np.ndarray:
-    """Scores negated for an ascending sort, NaN mapped to +inf (a NaN score ranks last)."""
-    key = -np.asarray(scores, dtype=np.float64)
+    """Scores negated for an ascending sort (floats keep their precision), NaN mapped to +inf (ranks last)."""
+    scores = np.asarray(scores)
+    key = -(scores if np.issubdtype(scores.dtype, np.floating) else scores.astype(np.float64))
     key[np.isnan(key)] = np.inf
     return key
 

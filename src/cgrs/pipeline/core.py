@@ -8,7 +8,6 @@ through their stores, so each image is embedded once per encoder and captioned o
 from __future__ import annotations
 
 import time
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -18,7 +17,7 @@ import numpy as np
 
 from ..captioners import Captioner, CaptionRunReport, CaptionStore
 from ..data.dataset import GalleryImage
-from ..data.images import load_image
+from ..data.loader import load_images
 from ..encoders import DualEncoder, Rescorer
 from ..factory import (
     build_captioner,
@@ -72,14 +71,6 @@ class GalleryIndex:
 
     def __len__(self) -> int:
         return len(self.images)
-
-
-def load_images(images: Sequence[GalleryImage], workers: int = 2):
-    """Decode images in order, a thread pool overlapping file I/O and JPEG decoding."""
-    if workers <= 1:
-        return [load_image(image.path) for image in images]
-    with ThreadPoolExecutor(workers) as pool:
-        return list(pool.map(lambda image: load_image(image.path), images))
 
 
 class Pipeline:

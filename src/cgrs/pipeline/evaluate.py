@@ -103,7 +103,7 @@ class EvalReport:
                     lines.append(f"| {direction} | {protocol} | {stage} | {cells} | {r.mean_recall:.2f} |")
                 if direction == "text_to_image" and protocol in self.ceiling:
                     cells = " | ".join(f"{self.ceiling[protocol].get(f'R@{k}', float('nan')):.2f}" for k in self.ks)
-                    lines.append(f"| {direction} | {protocol} | ceiling (duplicate captions) | {cells} | |")
+                    lines.append(f"| {direction} | {protocol} | maximum achievable (duplicate captions) | {cells} | |")
         return "\n".join(lines)
 
 
