@@ -11,7 +11,7 @@ is the same. The run is marked "not idle" when the load average exceeds half the
 runs are quoted in the README.
 
     python bench/bench_search.py            # all galleries (about 5-10 minutes on 2 idle cores)
-    python bench/bench_search.py --quick    # a smoke run: small galleries, 2 rounds (under a minute)
+    python bench/bench_search.py --quick    # a smoke run: small galleries, 2 rounds (about a minute)
 
 Writes bench/results/search.md and bench/results/search.json.
 """
@@ -113,14 +113,15 @@ def bench_gallery(label: str, gallery: np.ndarray, queries: np.ndarray, single: 
             "times_batched": batched["times"], "times_single": one["times"]}
 
 
-def demo_embeddings(cache: Path, n_queries: int) -> tuple[np.ndarray, np.ndarray]:
-    """lite embeddings of the demo gallery (cached in ``cache``) and of its first ``n_queries`` captions."""
+def demo_embeddings(cache: Path, n_queries: int, n_images: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """lite embeddings of the demo gallery (its first ``n_images``; cached in ``cache``) and of its first
+    ``n_queries`` captions."""
     from cgrs.data import open_dataset
     from cgrs.pipeline import Pipeline, PipelineConfig
 
     dataset = open_dataset(DEMO, "val")
     pipe = Pipeline(PipelineConfig(encoder="lite", cache_dir=cache))
-    vectors = np.ascontiguousarray(pipe.embed_gallery(dataset.images), dtype=np.float32)
+    vectors = np.ascontiguousarray(pipe.embed_gallery(dataset.images[:n_images]), dtype=np.float32)
     texts = [q.text for q in dataset.queries][:n_queries]
     return vectors, np.ascontiguousarray(pipe.encoder.encode_texts(texts), dtype=np.float32)
 
@@ -155,7 +156,8 @@ def render(info: dict, before, after, results: list[dict]) -> str:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--quick", action="store_true", help="smoke run: small galleries, 2 rounds, no encoding")
+    parser.add_argument("--quick", action="store_true",
+                        help="smoke run: small galleries (24 demo images embedded), 200 queries, 2 rounds")
     parser.add_argument("--rounds", type=int, default=5)
     parser.add_argument("--cache", type=Path, default=Path(tempfile.gettempdir()) / "cgrs-bench-search",
                         help="where the demo gallery's lite embeddings are kept between runs")
@@ -172,9 +174,9 @@ def main() -> None:
     for _, n, single in plan:
         results.append(bench_gallery("random", random_gallery(n, 256, seed=1), queries, single,
                                      rounds if n < 500_000 else min(rounds, 3)))
-    if not args.quick:
-        vectors, texts = demo_embeddings(args.cache, 1000)
-        results.append(bench_gallery("demo gallery, lite, caption queries", vectors, texts, 200, rounds))
+    vectors, texts = demo_embeddings(args.cache, n_queries, 24 if args.quick else None)
+    results.append(bench_gallery("demo gallery, lite, caption queries", vectors, texts, 20 if args.quick else 200,
+                                 rounds))
     images = unit(np.load(REFERENCE / "image_emb.npy"))
     captions = unit(np.load(REFERENCE / "caption_lite.npy"))[:n_queries]
     results.append(bench_gallery("UCM train reference set, lite, caption queries", images, captions,

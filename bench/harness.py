@@ -78,8 +78,9 @@ def interleaved(methods: dict[str, Callable[[], object]], rounds: int = 5, warmu
     from round to round), after ``warmup`` untimed rounds.
 
     Returns ``{"times": {name: [seconds per round]}, "medians": {name: s}, "best": {name: s},
-    "rounds": n, "ratios": {(a, b): median over rounds of time_b / time_a}}``: a ratio above 1 means
-    ``a`` is faster than ``b``. Example: ``interleaved({"a": f, "b": g}, rounds=3)["ratios"]["a", "b"]``.
+    "rounds": n, "ratios": {(a, b): median over rounds of time_b / time_a}, "ratio": (a, b) -> the
+    same}``: a ratio above 1 means ``a`` is faster than ``b``; ``times`` and ``medians`` are plain
+    data for a JSON record. Example: ``interleaved({"a": f, "b": g}, rounds=3)["ratio"]("a", "b")``.
     """
     names = list(methods)
     for _ in range(warmup):
@@ -95,6 +96,7 @@ def interleaved(methods: dict[str, Callable[[], object]], rounds: int = 5, warmu
               "medians": {n: statistics.median(t) for n, t in times.items()},
               "best": {n: min(t) for n, t in times.items()}}
     result["ratios"] = {(a, b): ratio(result, a, b) for a in names for b in names if a != b}
+    result["ratio"] = lambda a, b: ratio(result, a, b)
     return result
 
 

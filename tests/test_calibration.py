@@ -94,6 +94,9 @@ def test_resolve_fusion_order(tmp_path):
     assert (tmp_path / "calibration.md").read_text().count("alpha 0.65") >= 1    # the card section beside it
     found = resolve_fusion(cfg, *args)
     assert (found.alpha, found.normalization, found.source) == (0.65, "zscore", f"calibrated: {path}")
+    # the same weights in another compute precision share the calibration
+    fp16 = resolve_fusion(cfg, args[0], "lite:a+image-fp16+text-bf16@1", args[2])
+    assert (fp16.alpha, fp16.source) == (0.65, f"calibrated: {path}")
     # an explicit normalisation takes the calibrated alpha for that normalisation
     none = resolve_fusion(cfg.model_copy(update={"normalization": "none"}), *args)
     assert (none.alpha, none.normalization) == (0.8, "none") and none.source.startswith("calibrated:")

@@ -34,8 +34,9 @@ def oracle(queries: np.ndarray, gallery: np.ndarray, k: int) -> tuple[np.ndarray
 
 
 def check(queries, gallery, k=K, **options):
+    """The scan (never the direct path for small problems) against the oracle: same rows, same scores."""
     stats: dict = {}
-    scores, rows = exact_search(queries, gallery, k, stats=stats, **options)
+    scores, rows = exact_search(queries, gallery, k, stats=stats, direct_macs=0, **options)
     ref_scores, ref_rows = oracle(queries, gallery, k)
     np.testing.assert_array_equal(rows, ref_rows)
     np.testing.assert_array_equal(scores, ref_scores)
@@ -78,7 +79,7 @@ def test_duplicate_rows_tie_to_the_higher_row(precision):
     for q in range(len(queries)):
         gallery[rng.choice(3000, 25, replace=False)] = best[q]
     stats = check(queries, gallery, precision=precision)
-    scores, rows = exact_search(queries, gallery, K, precision=precision)
+    scores, rows = exact_search(queries, gallery, K, precision=precision, direct_macs=0)
     assert np.all(scores[:, 0] == scores[:, K - 1]) and np.all(np.diff(rows, axis=1) < 0)
     assert stats["fallback_alone"] == 0
 
@@ -93,7 +94,7 @@ def test_zero_rows_and_zero_query(precision):
     gallery = np.concatenate([base[:700], np.zeros((zeros, 16), np.float32), base[700:]])
     all_queries = np.concatenate([queries, np.zeros((1, 16), np.float32)])  # ... and a zero query
     stats = check(all_queries, gallery, precision=precision)
-    scores, rows = exact_search(all_queries, gallery, K, precision=precision)
+    scores, rows = exact_search(all_queries, gallery, K, precision=precision, direct_macs=0)
     assert rows[-1].tolist() == list(range(len(gallery) - 1, len(gallery) - 1 - K, -1))  # all ties: highest rows
     assert set(rows[0].tolist()) <= set(range(700, 700 + zeros)) and np.all(scores[0] == 0)  # the zero rows, tied at 0
     assert stats["fallback_fp32" if precision == "bf16" else "fallback_alone"] >= 1
@@ -106,9 +107,11 @@ def test_small_galleries_and_k_beyond_the_gallery(precision):
     for n in (1, GROUP - 3, GROUP, GROUP + 5, 300):
         gallery = unit(rng.standard_normal((n, 24)))
         check(queries, gallery, k=min(K, n), precision=precision)  # smaller than a block (and a group)
-        scores, rows = exact_search(queries, gallery, 50, precision=precision)
-        assert rows.shape == (5, min(n, 50))
-        np.testing.assert_array_equal(rows, oracle(queries, gallery, min(n, 50))[1])
+        for direct in (0, None):  # the scan, and the direct path small problems take by default
+            scores, rows = exact_search(queries, gallery, 50, precision=precision, direct_macs=direct)
+            assert rows.shape == (5, min(n, 50))
+            np.testing.assert_array_equal(rows, oracle(queries, gallery, min(n, 50))[1])
+            np.testing.assert_array_equal(scores, oracle(queries, gallery, min(n, 50))[0])
 
 
 def test_fallback_triggers_and_stays_exact():
@@ -125,9 +128,9 @@ def test_fallback_triggers_and_stays_exact():
 def test_bound_holds_on_real_products():
     """The stated bound |bf16 scan score - q.g| <= A + B|a| on unit and unnormalised vectors."""
     rng = np.random.default_rng(5)
-    for scale in (1.0, 37.0):
-        gallery = (unit(rng.standard_normal((4000, 256))) * rng.uniform(0.5, 1.5, (4000, 1)) * scale).astype(np.float32)
-        queries = unit(rng.standard_normal((64, 256)))
+    for scale, d in ((1.0, 256), (37.0, 256), (1.0, 1024)):  # 1024: oneDNN blocks the sum, still in fp32
+        gallery = (unit(rng.standard_normal((4000, d))) * rng.uniform(0.5, 1.5, (4000, 1)) * scale).astype(np.float32)
+        queries = unit(rng.standard_normal((64, d)))
         gal = prepare_gallery(gallery, "bf16")
         q32 = torch.from_numpy(queries)
         a_bound, b_bound = _bound(q32.double(), q32.bfloat16(), gal, "bf16")
@@ -158,7 +161,11 @@ def test_index_precision_option_and_memory_mapped_gallery(tmp_path):
         np.testing.assert_array_equal(results[precision][0], results["auto"][0])
     one = ExactIndex(precision="bf16")
     one.build(gallery)
-    for q in range(len(queries)):  # one query at a time: the wide-block path
+    for q in range(len(queries)):  # one query at a time: the block-diagonal bf16 product, and the index
+        stats: dict = {}
+        single = exact_search(queries[q], one._gallery, K, stats=stats, direct_macs=0)
+        assert stats["precision"] == "bf16"
+        np.testing.assert_array_equal(single[1][0], results["fp32"][1][q])
         np.testing.assert_array_equal(one.search(queries[q], K)[1][0], results["fp32"][1][q])
 
 

@@ -249,9 +249,9 @@ def test_registered_encoder_and_rescorer(tiny_ckpt):
 
 
 def test_encoder_option_errors(tiny_ckpt, tmp_path):
-    with pytest.raises(ModelLoadError, match="needs a checkpoint"):
+    with pytest.raises(DataError, match="needs a checkpoint"):
         ENCODERS.create("geotext")
-    with pytest.raises(ModelLoadError, match="unknown options"):
+    with pytest.raises(DataError, match="unknown option 'tokenizr'"):
         ENCODERS.create(f"geotext:{tiny_ckpt}", tokenizr="x")
     with pytest.raises(ModelLoadError, match="not found"):
         ENCODERS.create(f"geotext:{tmp_path / 'missing.pth'}", tokenizer=str(minilm_dir()))

@@ -243,17 +243,7 @@ def test_a_command_that_stores_refuses_a_read_only_cache(tmp_path):
     assert _tree(cache) == ["embeddings"]
 
 
-def _caption_store_opens_read_only() -> bool:
-    import inspect
-
-    from cgrs.captioners.store import CaptionStore
-
-    return "read_only" in inspect.signature(CaptionStore.__init__).parameters
-
-
 @pytest.mark.slow
-@pytest.mark.xfail(not _caption_store_opens_read_only(), run=False,
-                   reason="the caption store opens its SQLite file read-only only with CaptionStore(read_only=...)")
 def test_a_read_only_prebuilt_cache_serves_search(tmp_path):
     gallery = _folder(tmp_path / "g", FEW)
     cache = tmp_path / "cache"
@@ -315,3 +305,15 @@ def test_an_embedding_store_opened_read_only_serves_and_writes_nothing(tmp_path)
     # a folder that cannot be created (here under /proc) opens as an empty read-only store
     nowhere = EmbeddingStore(Path("/proc/cgrs-no-such-place"), "enc")
     assert nowhere.read_only and len(nowhere) == 0 and nowhere.missing(["a"]) == ["a"]
+
+
+def test_a_cache_that_takes_no_files_is_used_read_only_where_nothing_must_be_written():
+    from cgrs.cli.common import check_cache_dir
+    from cgrs.errors import DataError
+
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err):
+        assert check_cache_dir(Path("/proc"), "--cache-dir", writable=False) is False
+    assert "cgrs: the cache /proc is read-only: using what it holds, storing nothing" in err.getvalue()
+    with pytest.raises(DataError, match="--cache-dir /proc: cannot write in /proc"):
+        check_cache_dir(Path("/proc"), "--cache-dir", writable=True)

@@ -44,7 +44,7 @@ def test_shipped_model_encodes_real_images_and_texts(shipped):
     assert texts.shape == (2, shipped.dim) and texts.dtype == np.float32
     np.testing.assert_allclose(np.linalg.norm(texts, axis=1), 1.0, atol=1e-5)
     assert shipped.encode_texts([]).shape == (0, shipped.dim)
-    assert shipped.id.startswith("lite:default@")
+    assert shipped.id.startswith(f"lite:default{shipped.precision.tag}@")   # precision named unless fp32
 
 
 def test_shipped_model_matches_texts_to_their_images(shipped):

@@ -214,3 +214,9 @@ def test_train_fields_are_checked_before_training(tmp_path, args, toml, fragment
     result = run_cli(["train", *args, *extra, "--data", str(tmp_path / "no-such-data"), "--output", str(tmp_path / "out")])
     assert_one_line_error(result, *fragments)
     assert not (tmp_path / "out").exists()
+
+
+def test_a_refused_api_key_is_never_echoed():
+    with pytest.raises(DataError) as err:
+        CAPTIONERS.validate("openai:gpt-4o", {"api_key_env": "sk-secret123"}, source="flag")
+    assert "NAME of an environment variable" in str(err.value) and "sk-secret123" not in str(err.value)

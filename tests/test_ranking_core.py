@@ -13,11 +13,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from tests.conftest import REPO, run_cli
 
 from cgrs import Candidates, Hit, Retriever
 from cgrs.errors import DataError
 from cgrs.pipeline.ranking import MISSING_CAPTION_SCORE, rank_candidates
-from tests.conftest import REPO, run_cli
 
 K = 10
 

@@ -138,7 +138,7 @@ def test_workers_build_one_model_from_the_config_not_a_pipeline(tmp_path):
     images = _images(3)
     batch = {"key": np.asarray([im.key for im in images]), "image_id": np.asarray([im.image_id for im in images]),
              "path": np.asarray([str(im.path) for im in images])}
-    config = PipelineConfig(encoder="ray-test", captioner="ray-test", cache_dir=tmp_path).model_dump(mode="json")
+    config = PipelineConfig(encoder="ray-test", captioner="ray-test", cache_dir=tmp_path)
     embed = EmbedWorker(config)
     assert embed.fatal == "" and isinstance(embed.encoder, TinyEncoder) and not hasattr(embed, "pipeline")
     out = embed(batch)
@@ -146,7 +146,7 @@ def test_workers_build_one_model_from_the_config_not_a_pipeline(tmp_path):
     caption = CaptionWorker(config)
     assert caption.fatal == "" and caption(batch)["ok"].all()
     assert not (tmp_path / "captions.sqlite").exists() and not (tmp_path / "embeddings").exists()  # workers never write
-    bad = EmbedWorker({**config, "encoder_options": {"die": "x"}})
+    bad = EmbedWorker(config.model_copy(update={"encoder_options": {"die": "x"}}))
     assert bad.encoder is None and bad.fatal.startswith("DataError\tencoder 'ray-test': unknown option 'die'")
 
 

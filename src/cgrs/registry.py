@@ -89,7 +89,9 @@ def option_error(owner: str, options: type[BaseModel], exc: ValidationError, sou
     """One DataError line for the first problem of ``exc``: the backend, the option, what is allowed, the
     value given and where it came from."""
     error = exc.errors()[0]
-    key = ".".join(str(part) for part in error["loc"]) or None
+    loc = error["loc"]
+    # ("config", "str"): a union member's tag after the field name, not a nested key; ("exclude", 0) is one
+    key = (str(loc[0]) if len(loc) > 1 and isinstance(loc[1], str) else ".".join(map(str, loc))) or None
     where = _where(source, key)
     suffix = f" (from {where})" if where else ""
     by_name = {field.alias or name: field for name, field in options.model_fields.items()}
@@ -109,7 +111,9 @@ def option_error(owner: str, options: type[BaseModel], exc: ValidationError, sou
     else:
         text = error["msg"][0].lower() + error["msg"][1:]
     where_key = f" option {key}" if key else ""
-    given = f", got {error['input']!r}" if key and "input" in error and not isinstance(error["input"], Mapping) else ""
+    # the value is echoed except for a validator's own message (it may be refusing a secret, e.g. an API key)
+    echo = key and "input" in error and not isinstance(error["input"], Mapping) and error["type"] != "value_error"
+    given = f", got {error['input']!r}" if echo else ""
     return DataError(f"{owner}{where_key}: {text}{given}{suffix}")
 
 

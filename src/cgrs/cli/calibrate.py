@@ -82,7 +82,8 @@ def calibrate(ctx: typer.Context,
     result.command = _command_line(ctx)
     path = write_calibration(result, output or default_calibration_path(cfg, pipe.captioner))
 
-    table = Table(title=f"{dataset.name}: {folds}-fold cross-validation, strict text-to-image (R@1 / R@5 / R@10)")
+    table = Table(title=f"{result.data} split {result.split}: {folds}-fold cross-validation, strict text-to-image "
+                        "(R@1 / R@5 / R@10)")
     for column in ("fold", "images", "queries", "coarse", f"chosen (alpha {result.alpha:g}, {result.normalization})", "alpha 0.3"):
         table.add_column(column, justify="right")
     cell = lambda rec: " / ".join(f"{v:.2f}" for v in rec["strict"].values())  # noqa: E731

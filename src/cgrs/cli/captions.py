@@ -163,9 +163,11 @@ def import_(file: Annotated[Path, typer.Argument(help="a Batch API or `vllm run-
     which captioner and prompt each line belongs to."""
     from ..captioners import CAPTIONERS, resolve_prompt
     from ..captioners.openai_batch import import_results
-    from ..captioners.options import parse_key_values
     from ..captioners.runner import failure_summary
+    from ..registry import parse_key_values
 
+    if not file.is_file():
+        raise DataError(f"{file}: batch output file not found")
     captioner_id = prompt_hash = None
     if captioner:
         options = parse_key_values(option)

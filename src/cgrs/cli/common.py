@@ -17,6 +17,8 @@ from rich.table import Table
 from ..assets import DEMO_GALLERY
 from ..data import Dataset, open_dataset
 from ..errors import DataError
+from ..executors import validate_executor
+from ..factory import validate_config
 from ..pipeline import PipelineConfig
 
 console = Console(stderr=True)
@@ -49,6 +51,8 @@ def build_config(config: Optional[Path], cache: Optional[str] = None, **flags) -
     stores into the cache; "read": a read-only cache will do) the cache folder is checked (and created)
     before any work (``check_cache_dir``)."""
     cfg = PipelineConfig.load(config, **flags)
+    validate_config(cfg)  # a bad backend or option fails before the cache folder is touched
+    validate_executor(cfg)
     if cache is not None:
         check_cache_dir(cfg.cache_dir, cache_dir_source(flags.get("cache_dir"), config), writable=cache == "write")
     return cfg

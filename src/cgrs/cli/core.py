@@ -127,8 +127,8 @@ def caption(config: ConfigOpt = None, data: DataOpt = None, split: SplitOpt = No
             batch_max_requests: BatchMaxRequestsOpt = 50_000, batch_max_mb: BatchMaxMbOpt = 200.0) -> None:
     """Caption images into the caption store: the whole gallery, or the top-K candidates of the dataset's queries.
     With --batch (openai captioner) through the OpenAI Batch API; a run that leaves failed images exits 1."""
-    from ..captioners.options import parse_key_values
     from ..captioners.runner import add_cost, captioner_model, failure_summary, load_price_table, plan_captioning, price_for
+    from ..registry import parse_key_values
     from .captions import caption_batch
 
     for value, flag in ((concurrency, "--concurrency"), (rpm, "--rpm"), (tpm, "--tpm"), (batch_size, "--batch-size"),

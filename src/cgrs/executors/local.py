@@ -33,15 +33,27 @@ class LocalExecutor(Executor):
         pass
 
     def embed(self, pipeline: Pipeline, images: Sequence[GalleryImage], progress: Progress | None = None) -> int:
-        from ..data.loader import load_images
+        """Embed the images the store lacks; batch i+1 is decoded (and, for an encoder with
+        ``prepare_images``, resized and scaled) in background threads while batch i is encoded."""
+        from ..data.loader import load_images, prefetch
 
         keys = [image.key for image in images]
+        store, encoder, size = pipeline.embedding_store, pipeline.encoder, pipeline.config.image_batch_size
+        todo = store.pending_positions(keys)   # what fill() will ask for, in its order and batches
+        expected = iter([todo[start:start + size] for start in range(0, len(todo), size)])
+        loaded = prefetch([[images[i] for i in todo[start:start + size]] for start in range(0, len(todo), size)],
+                          getattr(encoder, "prepare_images", None), pipeline.config.workers)
 
         def compute(positions: list[int]) -> np.ndarray:
-            pixels = load_images([images[i] for i in positions], pipeline.config.workers)
-            return pipeline.encoder.encode_images(pixels)
+            pixels = next(loaded, None)
+            if list(positions) != next(expected, None):   # fill() asked for another batch: decode that one
+                pixels = load_images([images[i] for i in positions], pipeline.config.workers)
+            return encoder.encode_images(pixels)
 
-        return pipeline.embedding_store.fill(keys, compute, batch=pipeline.config.image_batch_size, progress=progress)
+        try:
+            return store.fill(keys, compute, batch=size, progress=progress)
+        finally:
+            loaded.close()
 
     def caption(self, pipeline: Pipeline, images: Sequence[GalleryImage],
                 progress: Progress | None = None) -> CaptionRunReport:

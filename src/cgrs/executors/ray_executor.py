@@ -1,7 +1,8 @@
 """``ray``: embedding and captioning on a Ray cluster (Ray Data ``map_batches`` over an actor pool).
 
 Each actor builds the model once (``cgrs.factory.build_encoder`` / ``build_captioner`` from the
-driver's config, exactly as the driver does; never a whole pipeline) and then maps batches of ``batch_size`` images; GPUs and CPUs per actor are options.
+driver's ``PipelineConfig``, sent pickled, exactly as the driver does; never a whole pipeline) and then
+maps batches of ``batch_size`` images; GPUs and CPUs per actor are options.
 Workers read the images from their paths, so the gallery must be visible at the same path on every
 node (a shared file system or the same mount).
 
@@ -37,6 +38,7 @@ from .base import EXECUTORS, Executor, Progress
 if TYPE_CHECKING:
     from ..captioners import CaptionRunReport
     from ..data.dataset import GalleryImage
+    from ..pipeline.config import PipelineConfig
     from ..pipeline.core import Pipeline
 
 log = logging.getLogger(__name__)
@@ -110,15 +112,13 @@ def _worker_setup(imports: Sequence[str], threads: int | None) -> None:
 class EmbedWorker:
     """One actor: builds the encoder once, then embeds batches of image paths."""
 
-    def __init__(self, config: dict, imports: Sequence[str] = (), threads: int | None = None) -> None:
-        self.encoder, self.fatal = None, ""
+    def __init__(self, config: PipelineConfig, imports: Sequence[str] = (), threads: int | None = None) -> None:
+        self.encoder, self.fatal, self.config = None, "", config
         try:
             _worker_setup(imports, threads)
             from ..factory import build_encoder
-            from ..pipeline.config import PipelineConfig
 
-            self.config = PipelineConfig(**config)
-            self.encoder = build_encoder(self.config)
+            self.encoder = build_encoder(config)
         except Exception as exc:  # reported through the results: Ray would only say "actor died"
             self.fatal = _error_text(exc)
 
@@ -162,14 +162,13 @@ def _raise_worker_error(text: str) -> None:
 class CaptionWorker:
     """One actor: builds the captioner once, then captions batches (one outcome per image, failures too)."""
 
-    def __init__(self, config: dict, imports: Sequence[str] = (), threads: int | None = None) -> None:
+    def __init__(self, config: PipelineConfig, imports: Sequence[str] = (), threads: int | None = None) -> None:
         self.captioner, self.fatal = None, ""
         try:
             _worker_setup(imports, threads)
             from ..factory import build_captioner
-            from ..pipeline.config import PipelineConfig
 
-            self.captioner = build_captioner(PipelineConfig(**config))
+            self.captioner = build_captioner(config)
         except Exception as exc:  # reported through the results: Ray would only say "actor died"
             self.fatal = _error_text(exc)
 
@@ -280,7 +279,7 @@ class RayExecutor(Executor):
         rows_per_block = max(batch_size, math.ceil(n_items / MAX_BLOCKS / batch_size) * batch_size)
         return _Plan(actors, round(num_cpus, 3), o.num_gpus, batch_size, max(1, math.ceil(n_items / rows_per_block)), threads)
 
-    def _run(self, worker_cls, config: dict, rows: list[dict], batch_size: int) -> Iterator[dict[str, np.ndarray]]:
+    def _run(self, worker_cls, config: PipelineConfig, rows: list[dict], batch_size: int) -> Iterator[dict[str, np.ndarray]]:
         """Stream the output batches of ``worker_cls`` over ``rows`` as they finish."""
         ray = self.connect()
         plan = self._plan(ray, len(rows), batch_size)
@@ -304,9 +303,9 @@ class RayExecutor(Executor):
             raise
 
     @staticmethod
-    def _config(pipeline: Pipeline, **updates: Any) -> dict:
-        config = pipeline.config.model_copy(update={"executor": "local", "executor_options": {}, **updates})
-        return config.model_dump(mode="json")
+    def _config(pipeline: Pipeline, **updates: Any) -> PipelineConfig:
+        """The driver's config for the workers (pickled by Ray: the executors never import the pipeline)."""
+        return pipeline.config.model_copy(update={"executor": "local", "executor_options": {}, **updates})
 
     # stages ---------------------------------------------------------------------------------------------
     def embed(self, pipeline: Pipeline, images: Sequence[GalleryImage], progress: Progress | None = None) -> int:

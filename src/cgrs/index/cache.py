@@ -37,7 +37,11 @@ def build_cached(index: VectorIndex, vectors: np.ndarray, folder: Path | None, g
     if folder is None or not index.persistent or len(vectors) < (PERSIST_MIN_ROWS if min_rows is None else min_rows):
         index.build(vectors)
         return False
-    folder.mkdir(parents=True, exist_ok=True)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError:  # a read-only cache: build in memory, save nothing
+        index.build(vectors)
+        return False
     path = index_path(folder, gallery, spec, options)
     if path.exists():
         try:

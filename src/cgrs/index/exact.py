@@ -85,6 +85,8 @@ DIAG_ROWS = 8
 SUPER_GROUPS_PER_K = 8
 # Groups a query may keep before the bound is declared unable to certify it (then: fp32 scan).
 DEFAULT_MAX_CANDIDATES = 256
+# Up to this many multiply-adds every pair is simply scored exactly (float64 sums), with no scan.
+SMALL_MACS = 1 << 20
 # Below this many multiply-adds a search runs on one thread: waking a thread pool costs more than the
 # work (and far more when other jobs preempt the pool's threads, as on a shared machine).
 SINGLE_THREAD_MACS = 1 << 24
@@ -436,10 +438,10 @@ def _scan(queries: np.ndarray, gal: PreparedGallery, k: int, precision: str, max
             del tile, scores
             if rows is not None and (release is None or release):
                 release_pages(rows)
-        s, i = _finish(queries[qs:qs + rq], gal, k, a_b, bound_b, failed, pool, release)
+        s, i, done = _finish(queries[qs:qs + rq], gal, k, a_b, bound_b, failed, pool, release)
         out_s[qs:qs + rq] = s
         out_i[qs:qs + rq] = i
-        failed_all[qs:qs + rq] = failed.numpy()
+        failed_all[qs:qs + rq] = ~done  # failed, or (defensive) short of k candidates: redone in fp32
     return out_s, out_i, failed_all
 
 
@@ -457,8 +459,10 @@ def _kth_largest(owner: torch.Tensor, values: torch.Tensor, n: int, k: int) -> t
 
 
 def _finish(queries: np.ndarray, gal: PreparedGallery, k: int, a_b: torch.Tensor, b: float,
-            failed: torch.Tensor, pool: list[tuple], release: bool | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Certified candidates of one query batch from its kept groups, re-scored exactly, best k.
+            failed: torch.Tensor, pool: list[tuple],
+            release: bool | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Certified candidates of one query batch from its kept groups, re-scored exactly, best k; and
+    which queries got their k (the others are to be redone).
 
     The k-th largest kept group maximum is a lower bound of t_k (k groups, k distinct rows) and, the
     top rows lying in distinct groups as a rule, nearly t_k itself: its threshold prunes the groups,
@@ -466,8 +470,9 @@ def _finish(queries: np.ndarray, gal: PreparedGallery, k: int, a_b: torch.Tensor
     rq = len(queries)
     out_s = np.zeros((rq, k), dtype=np.float32)
     out_i = np.zeros((rq, k), dtype=np.int64)
+    answered = np.zeros(rq, dtype=bool)
     if not pool:
-        return out_s, out_i
+        return out_s, out_i, answered
     pq, lower = torch.cat([e[0] for e in pool]), torch.cat([e[4] for e in pool])
     ok = ~failed[pq]
     thr = _threshold(_kth_largest(pq[ok], lower[ok], rq, k), a_b, b)
@@ -483,7 +488,8 @@ def _finish(queries: np.ndarray, gal: PreparedGallery, k: int, a_b: torch.Tensor
     done, pick = _select(cq, cand, scores, rq, k)
     out_s[done] = scores[pick]
     out_i[done] = cand[pick]
-    return out_s, out_i
+    answered[done] = True
+    return out_s, out_i, answered & ~failed.numpy()
 
 
 def _rescore(queries: np.ndarray, gal: PreparedGallery, cq: np.ndarray, rows: np.ndarray,
@@ -511,10 +517,23 @@ def _select(cq: np.ndarray, rows: np.ndarray, scores: np.ndarray, n_q: int, k: i
     return done, order[first[done][:, None] + np.arange(k)[None, :]]
 
 
+def _small_exact(queries: np.ndarray, gal: PreparedGallery, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """A problem too small for the scan's fixed costs: every pair scored as the re-score does
+    (float64 sums of the fp32 products, rounded to float32), ordered the same way."""
+    gallery = np.concatenate([np.asarray(s, dtype=np.float32) for s in gal.shards]) if len(gal.shards) > 1 \
+        else np.asarray(gal.shards[0], dtype=np.float32)
+    scores = np.einsum("qd,nd->qn", queries, gallery, dtype=np.float64, casting="safe").astype(np.float32)
+    # stable sort of the columns reversed: equal scores keep the higher row first
+    order = np.argsort(-scores[:, ::-1], axis=1, kind="stable")[:, :k]
+    rows = scores.shape[1] - 1 - order
+    return np.take_along_axis(scores, rows, axis=1), rows
+
+
 def exact_search(queries: np.ndarray, gallery: np.ndarray | Sequence[np.ndarray] | PreparedGallery, k: int,
                  query_batch: int | None = None, gallery_block: int | None = None,
                  release: bool | None = None, precision: Precision = "auto",
-                 max_candidates: int | None = None, stats: dict | None = None) -> tuple[np.ndarray, np.ndarray]:
+                 max_candidates: int | None = None, stats: dict | None = None,
+                 direct_macs: int | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Top-k inner products of ``queries`` against ``gallery`` (a matrix, a list of shards, or
     ``prepare_gallery``'s result), the same as fp32 brute force whatever the scan precision.
 
@@ -522,7 +541,9 @@ def exact_search(queries: np.ndarray, gallery: np.ndarray | Sequence[np.ndarray]
     ``release`` (default: on) returns the pages of memory-mapped blocks after use; ``precision``:
     ``auto`` | ``bf16`` | ``fp32`` scan; ``max_candidates``: groups of ``GROUP`` rows a query may keep
     in the bf16 scan before it falls back to fp32; ``stats``: a dict that receives how many queries
-    fell back (``fallback_fp32``, ``fallback_alone``) and the precision used.
+    fell back (``fallback_fp32``, ``fallback_alone``) and the precision used; ``direct_macs``: problems
+    of at most this many multiply-adds (default ``SMALL_MACS``) skip the scan and score every pair
+    exactly (0: always scan).
     Returns (scores, indices), each (n_queries, k), best first, equal scores the higher row first;
     indices count rows across the shards in order. Example::
 
@@ -555,6 +576,10 @@ def exact_search(queries: np.ndarray, gallery: np.ndarray | Sequence[np.ndarray]
     gallery_block = max(gallery_block, min(wide, MAX_BLOCK_BYTES // (4 * max(1, dim))))
     small = len(queries) * total * max(1, dim) < SINGLE_THREAD_MACS
     info = {"precision": precision, "fallback_fp32": 0, "fallback_alone": 0}
+    if len(queries) * total * max(1, dim) <= (SMALL_MACS if direct_macs is None else direct_macs):
+        if stats is not None:
+            stats.update(info, precision="float64 (small)")
+        return _small_exact(queries, gal, k)
     with torch.inference_mode(), _threads(1 if small else None), _fp32_matmul():
         scores, rows, failed = _scan(queries, gal, k, precision, max_groups, query_batch, gallery_block, release)
         if precision == "bf16" and failed.any():
@@ -576,13 +601,15 @@ def exact_search(queries: np.ndarray, gallery: np.ndarray | Sequence[np.ndarray]
 
 def working_memory_bytes(n_queries: int, k: int, n_blocks: int, query_batch: int | None = None,
                          gallery_block: int | None = None) -> int:
-    """Bytes of scratch memory ``exact_search`` needs beyond its inputs and outputs: one fp32 score
-    tile plus the kept groups (at most ``DEFAULT_MAX_CANDIDATES`` of ``GROUP`` scores per query and
-    the running top-k per block); used by the docs and the benchmark. A memory-mapped gallery adds at
-    most one block of resident pages (``MAX_BLOCK_BYTES``); the bf16 copy adds 2 bytes per value."""
+    """Bytes of scratch memory ``exact_search`` needs beyond its inputs and outputs, an upper bound:
+    one score tile (fp32 at most; the first bf16 block is ``FIRST_BLOCK_SCALE`` blocks wide) plus the
+    kept groups (at most ``DEFAULT_MAX_CANDIDATES`` groups of ``GROUP`` scores and their indices per
+    query); used by the docs and the benchmark (``k`` and ``n_blocks`` are kept for callers). A
+    memory-mapped gallery adds at most one block of resident pages (``MAX_BLOCK_BYTES``); the bf16
+    copy of an ``ExactIndex`` adds 2 bytes per gallery value."""
     qb = min(n_queries, query_batch or DEFAULT_QUERY_BATCH)
     block = gallery_block or DEFAULT_GALLERY_BLOCK
-    return 4 * qb * block + 12 * qb * k * n_blocks + 12 * qb * DEFAULT_MAX_CANDIDATES * GROUP // 8
+    return 4 * qb * block * FIRST_BLOCK_SCALE + qb * DEFAULT_MAX_CANDIDATES * (4 * GROUP + 32)
 
 
 class ExactOptions(Options):

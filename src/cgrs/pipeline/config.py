@@ -81,7 +81,7 @@ class PipelineConfig(BaseModel):
         "auto", description="coarse-score normalisation within each candidate list; auto = none for cosines, minmax for rescorer logits")
     caption_pooling: Literal["whole", "max"] = Field(
         "whole", description="whole: one embedding per caption; max: best line of a multi-line caption")
-    cache_dir: Path = Field(default_factory=lambda: default_cache_dir(),
+    cache_dir: Path = Field(default_factory=default_cache_dir,
                             description="embedding store and caption store live here (default_cache_dir())")
     device: str | None = Field(None, description="cpu | cuda | cuda:<n> | mps; None: cuda when available")
     image_batch_size: int = Field(32, ge=1)

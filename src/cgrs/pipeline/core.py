@@ -22,13 +22,14 @@ from ..encoders import DualEncoder, Rescorer
 from ..factory import (
     build_captioner,
     build_encoder,
+    build_index,
     build_rescorer,
     build_text_encoder,
     open_caption_store,
     open_embedding_store,
     validate_config,
 )
-from ..index import INDEXES, EmbeddingStore, VectorIndex
+from ..index import EmbeddingStore, VectorIndex
 from ..index.store import encoder_slug
 from ..text import SentenceEncoder
 from .config import PipelineConfig
@@ -161,7 +162,7 @@ class Pipeline:
         from ..index import build_cached, gallery_fingerprint
 
         vectors = self.embed_gallery(images, progress)
-        index = INDEXES.create(self.config.index, **self.config.index_options)
+        index = build_index(self.config)
         store = self.embedding_store
         build_cached(index, vectors, store.dir / "indexes", gallery_fingerprint([image.key for image in images]),
                      self.config.index, self.config.index_options)
