@@ -70,7 +70,7 @@ def main() -> None:
     parser.add_argument("--images", type=int, default=64, help="demo images embedded per round")
     parser.add_argument("--texts", type=int, default=1024, help="demo captions embedded per round")
     parser.add_argument("--rounds", type=int, default=5)
-    parser.add_argument("--batch-sizes", default="16,32,64", help="images per forward tried for the auto precision")
+    parser.add_argument("--batch-sizes", default="4,8,16,32", help="images per forward tried for the auto precision")
     parser.add_argument("--out", type=Path, default=RESULTS / "embed", help="writes OUT.md and OUT.json")
     args = parser.parse_args()
 

@@ -53,12 +53,14 @@ def time_serve(cache: Path, timeout: float, extra: list[str] | None = None) -> t
     port = free_port()
     cmd = [sys.executable, *(extra or []), "-m", "cgrs", "serve", "--host", HOST, "--port", str(port),
            "--log-level", "warning", "--cache-dir", str(cache)]
+    log = tempfile.TemporaryFile(mode="w+")   # a file, not a pipe: -X importtime fills a pipe and blocks
     start = time.perf_counter()
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=ENV)
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=log, text=True, env=ENV)
     try:
         while time.perf_counter() - start < timeout:
             if proc.poll() is not None:
-                raise SystemExit(f"cgrs serve exited with {proc.returncode}:\n{proc.stderr.read()[-3000:]}")
+                log.seek(0)
+                raise SystemExit(f"cgrs serve exited with {proc.returncode}:\n{log.read()[-3000:]}")
             try:
                 with urllib.request.urlopen(f"http://{HOST}:{port}/api/health", timeout=2) as r:
                     if r.status == 200:
@@ -71,11 +73,14 @@ def time_serve(cache: Path, timeout: float, extra: list[str] | None = None) -> t
     finally:
         proc.terminate()
         try:
-            _, err = proc.communicate(timeout=30)
+            proc.wait(timeout=30)
         except subprocess.TimeoutExpired:
             proc.kill()
-            _, err = proc.communicate()
-    return elapsed, err or ""
+            proc.wait()
+        log.seek(0)
+        err = log.read()
+        log.close()
+    return elapsed, err
 
 
 def time_search(cache: Path, query: str, timeout: float, extra: list[str] | None = None) -> tuple[float, str]:
@@ -90,12 +95,14 @@ def time_search(cache: Path, query: str, timeout: float, extra: list[str] | None
 
 
 def heavy_imports(importtime_stderr: str) -> dict[str, float]:
-    """{top-level package: cumulative import ms} for the HEAVY packages in ``-X importtime`` output."""
+    """{top-level package: ms} for the HEAVY packages in ``-X importtime`` output: the summed self time of
+    the package's modules (its own cost, without the other packages it imports)."""
     out: dict[str, float] = {}
     for line in importtime_stderr.splitlines():
-        m = re.match(r"import time:\s+\d+ \|\s+(\d+) \| (\s*)(\S+)", line)
-        if m and m.group(3) in HEAVY:
-            out[m.group(3)] = max(out.get(m.group(3), 0.0), int(m.group(1)) / 1000)
+        m = re.match(r"import time:\s+(\d+) \|\s+\d+ \| \s*(\S+)", line)
+        if m and m.group(2).partition(".")[0] in HEAVY:
+            top = m.group(2).partition(".")[0]
+            out[top] = out.get(top, 0.0) + int(m.group(1)) / 1000
     return out
 
 
@@ -138,7 +145,7 @@ def main() -> None:
     for name, r in results.items():
         lines.append(f"| `cgrs {name}` | {r['cold']:.1f} s | {r['cold_process_warm_store']:.1f} s | "
                      f"{r['warm_median']:.1f} s | {', '.join(f'{t:.1f}' for t in r['warm'])} |")
-    lines += ["", "Heavy packages imported (cumulative import time in a warm `-X importtime` run, ms; absent = not imported):",
+    lines += ["", "Heavy packages imported (their modules' own import time in a warm `-X importtime` run, ms; absent = not imported):",
               "", "| package | " + " | ".join(f"`cgrs {n}`" for n in results) + " |",
               "|---|" + "---|" * len(results)]
     for pkg in HEAVY:

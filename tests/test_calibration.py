@@ -16,12 +16,12 @@ from cgrs.fusion.calibration import (
     CALIBRATION_FILE,
     PAPER_ALPHA,
     CalibrationResult,
-    assign_folds,
     calibration_key,
     resolve_fusion,
     write_calibration,
 )
 from cgrs.pipeline import PipelineConfig
+from cgrs.pipeline.calibrate import assign_folds
 
 
 @pytest.fixture(scope="module")
@@ -211,3 +211,39 @@ def test_identical_reference_images_are_all_left_out(captioner):
     number = {text: i for i, text in enumerate(ref.captions)}
     text = captioner.caption_embeddings(ref.image_emb[group[:1]], [ref.keys[group[0]]])[0]
     assert all(number[line] in outside for line in text.split("\n"))
+
+
+@pytest.mark.slow  # embeds 24 images with the 4-view lite encoder
+def test_calibrate_a_captioner_without_reference_writes_to_the_cache(small_gallery, tmp_path):
+    import re
+
+    from cgrs.captioners import CAPTIONERS, Captioner, CaptionOutcome
+    from cgrs.cli import app
+    from cgrs.text import TEXT_ENCODERS
+
+    class ClassName(Captioner):
+        """A stand-in for a VLM (no reference set): the UCM class of the image id."""
+
+        id, prompt, batch_size = "calibration-test-classname", "describe the scene", 64
+
+        def caption_batch(self, jobs):
+            return [CaptionOutcome(j.key, text=f"an aerial photograph of {re.sub(r'[0-9]+$', '', j.image_id)}")
+                    for j in jobs]
+
+    if "calibration-test" not in CAPTIONERS.names():
+        CAPTIONERS.register("calibration-test", "test captioner: the image's class name")(ClassName)
+    cache = tmp_path / "cache"
+    result = CliRunner().invoke(app, ["calibrate", "--data", str(small_gallery), "--split", "val", "--folds", "3",
+                                      "--alpha-step", "0.5", "--captioner", "calibration-test", "--cache-dir", str(cache),
+                                      "--device", "cpu"])
+    assert result.exit_code == 0, result.output
+    path = cache / CALIBRATION_FILE                       # no reference set: the cache folder
+    entry = json.loads(path.read_text())["entries"][0]
+    assert entry["settings"]["held_out_from_reference"] is False
+    assert {f["captioner"] for f in entry["folds"]} == {"calibration-test-classname"}
+    assert [f["images"] for f in entry["folds"]] == [8, 8, 8]
+    cfg = PipelineConfig(cache_dir=cache, captioner="calibration-test")
+    from cgrs.encoders import ENCODERS
+
+    fusion = resolve_fusion(cfg, ClassName(), ENCODERS.create("lite", device="cpu").id, TEXT_ENCODERS.create("minilm", device="cpu").id)
+    assert fusion.source == f"calibrated: {path}" and fusion.alpha == entry["alpha"]

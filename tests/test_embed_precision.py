@@ -12,7 +12,7 @@ import pytest
 from cgrs.data import GalleryImage, load_image
 from cgrs.data.loader import load_images, prefetch
 from cgrs.encoders import ENCODERS
-from cgrs.encoders.lite import LiteEncoder, TowerPrecision, native_reduced_precisions, resolve_precision
+from cgrs.encoders.lite import LiteEncoder, TowerPrecision, native_reduced_precisions, resolve_precision, without_precision
 from cgrs.errors import CgrsError, ImageLoadError, ModelLoadError
 
 DEMO = Path(__file__).resolve().parent.parent / "src" / "cgrs" / "assets" / "demo" / "images"
@@ -36,10 +36,10 @@ def fp32() -> LiteEncoder:
 
 
 def test_auto_picks_per_tower_by_cpu_flags():
-    assert resolve_precision("auto", "cpu", SPR) == TowerPrecision("fp16", "bf16")
-    assert resolve_precision("auto", "cpu", frozenset({"avx512f", "avx512_bf16"})) == TowerPrecision("fp32", "bf16")
+    assert resolve_precision("auto", "cpu", SPR) == TowerPrecision("fp16", "fp32")
+    assert resolve_precision("auto", "cpu", frozenset({"avx512f", "avx512_bf16"})) == TowerPrecision()
     assert resolve_precision("auto", "cpu", frozenset({"avx2"})) == TowerPrecision()
-    assert resolve_precision("auto", "cuda:0") == TowerPrecision("fp16", "bf16")
+    assert resolve_precision("auto", "cuda:0") == TowerPrecision("fp16", "fp16")
     assert resolve_precision("bf16", "cpu", frozenset()) == TowerPrecision("bf16", "bf16")
     assert native_reduced_precisions("cpu", SPR) == {"bf16", "fp16"}
     assert TowerPrecision().tag == "" and TowerPrecision("fp16", "bf16").tag == "+image-fp16+text-bf16"
@@ -52,6 +52,7 @@ def test_precision_option_reaches_the_encoder_and_its_id(fp32):
     forced = ENCODERS.create("lite", device="cpu", precision="fp16")
     assert forced.id.startswith("lite:default+image-fp16+text-fp16@")
     assert forced.id.rpartition("@")[2] == fp32.id.rpartition("@")[2]       # same weights hash
+    assert without_precision(forced.id) == forced.model_id == fp32.id == fp32.model_id
     with pytest.raises(CgrsError, match="precision"):
         ENCODERS.create("lite", device="cpu", precision="half")
 

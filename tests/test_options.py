@@ -51,6 +51,8 @@ def test_every_backend_of_every_role_declares_its_options():
     for role, registry in ROLES.items():
         for name in registry.names():
             backend = registry.backend(name)
+            if not getattr(backend.factory, "__module__", "").startswith("cgrs."):
+                continue  # a test double registered by another test module
             assert backend.options is not None and issubclass(backend.options, Options), (role, name)
 
 
@@ -188,7 +190,7 @@ CLI_CASES = [
     ("search-rescorer-file", ["search", "boats", "--rescorer", "geotext-itm:x.pth"],
      '[pipeline.rescorer_options]\ntoken_cache = -1\n', ["rescorer 'geotext-itm' option token_cache: must be >= 0", "config file"]),
     ("search-unknown-backend-flag", ["search", "boats", "--captioner", "gpt"], "",
-     ["unknown captioner backend 'gpt'; known: openai", "(from flag)"]),
+     ["unknown captioner backend 'gpt'; known: ", "openai", "retrieval", "(from flag)"]),
 ]
 
 

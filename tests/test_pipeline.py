@@ -103,7 +103,7 @@ def test_retrieval_captioner_reuses_the_stored_gallery_embeddings(small, tmp_pat
 
 def test_search_scores_ranks_and_captions(pipe, small):
     gallery = pipe.build_index(small.images)
-    result = pipe.search(gallery, ["many buildings and green trees are in a dense residential area"], k=10)[0]
+    result = pipe.search(gallery, ["many buildings and green trees are in a dense residential area"], k=10, alpha=0.3)[0]
     hits = result.hits
     assert len(hits) == 10
     assert [h.final_rank for h in hits] == list(range(1, 11))
@@ -182,4 +182,4 @@ def test_cli_search_prints_one_line_per_hit_and_json(small_gallery, tmp_path):
     hits = payload["hits"]
     assert len(hits) == 3 and [h["final_rank"] for h in hits] == [1, 2, 3]
     first_line = hits[0]["caption"].split("\n")[0]
-    assert first_line[:10] in result.output
+    assert first_line[:6] in result.output

@@ -1,5 +1,7 @@
-"""The HTML report for real: ``cgrs evaluate --report DIR`` with the embedded default on 24 demo images,
-then the page in headless Chromium (it renders, every image loads, no console errors).
+"""The HTML report for real: ``cgrs evaluate --report DIR`` with the embedded default on the demo
+gallery (UCM-Captions val), then the page in headless Chromium (it renders, every image loads, no
+console errors). The embedding store is pytest's cache folder of the server's browser test, so the
+210 images are embedded once for both (``-p no:cacheprovider``: a tmp folder, embedded each run).
 
 A screenshot goes to the test's tmp folder, and to docs/report.png with CGRS_UPDATE_SCREENSHOT=1.
 """
@@ -18,16 +20,22 @@ CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic"
                  "--disable-background-networking", "--disable-component-update", "--disable-sync"]
 REPO = Path(__file__).resolve().parents[1]
 
-pytestmark = pytest.mark.slow  # embeds 24 images with the 4-view lite encoder, captions them, renders
+pytestmark = pytest.mark.slow  # embeds 210 images with the 4-view lite encoder (once per pytest cache), renders
 
 
 @pytest.fixture(scope="module")
-def report_dir(small_gallery, tmp_path_factory) -> Path:
+def cache_dir(tmp_path_factory, request) -> Path:
+    store = getattr(request.config, "cache", None)  # None under -p no:cacheprovider
+    return store.mkdir("cgrs_server_browser") if store is not None else tmp_path_factory.mktemp("report_cache")
+
+
+@pytest.fixture(scope="module")
+def report_dir(demo_dir, cache_dir, tmp_path_factory) -> Path:
     from cgrs.cli import app
 
-    root = tmp_path_factory.mktemp("report")
-    out = root / "report"
-    args = ["evaluate", "--data", str(small_gallery), "--t2i-only", "--cache-dir", str(root / "cache"),
+    out = tmp_path_factory.mktemp("report") / "report"
+    cache = cache_dir
+    args = ["evaluate", "--data", str(demo_dir), "--split", "val", "--t2i-only", "--cache-dir", str(cache),
             "--device", "cpu", "--report", str(out)]
     result = CliRunner().invoke(app, args)
     assert result.exit_code == 0, result.output
@@ -45,7 +53,7 @@ class _Images(HTMLParser):
             self.src.append(dict(attrs)["src"])
 
 
-def test_evaluate_report_content(report_dir, small_gallery):
+def test_evaluate_report_content(report_dir, demo_dir):
     from cgrs.data import read_captions_jsonl
 
     text = (report_dir / "index.html").read_text(encoding="utf-8")
@@ -54,7 +62,7 @@ def test_evaluate_report_content(report_dir, small_gallery):
     assert all((report_dir / src).is_file() for src in parser.src)
     for name in ("recall_curves.png", "per_class.png", "alpha_sweep.png"):
         assert name in parser.src
-    ids = {image.image_id for image in read_captions_jsonl(small_gallery).images}
+    ids = {image.image_id for image in read_captions_jsonl(demo_dir, split="val").images}
     assert text.count('class="query"') == 12
     shown = [src for src in parser.src if src.startswith("thumbs/")]
     assert shown and all(any(src.startswith(f"thumbs/{i}-") for i in ids) for src in shown)
@@ -84,7 +92,7 @@ def test_report_renders_in_chromium(report_dir, tmp_path):
         assert [src for src, width in widths if not width > 0] == []
         assert page.locator(".query").count() == 12
         assert page.locator(".cand.rel").count() >= 1     # relevant images are marked
-        assert page.inner_text("h1").startswith("cgrs report")
+        assert page.inner_text("h1").startswith("cgrs report: demo:val")
         shot = tmp_path / "report.png"
         page.screenshot(path=str(shot), full_page=False)
         assert shot.stat().st_size > 20_000
@@ -98,3 +106,17 @@ def test_report_renders_in_chromium(report_dir, tmp_path):
         browser.close()
     assert not errors, errors
     assert not failed, failed
+
+
+def test_demo_states_its_alpha_and_writes_the_report(cache_dir, tmp_path):
+    from cgrs.cli import app
+    from cgrs.fusion.calibration import PAPER_ALPHA
+
+    result = CliRunner().invoke(app, ["demo", "--cache-dir", str(cache_dir), "--device", "cpu", "--output", str(tmp_path)])
+    assert result.exit_code == 0, result.output
+    said = " ".join(result.output.split())
+    assert "fusion: alpha" in said and ("calibrated:" in said or f"paper default {PAPER_ALPHA}" in said)
+    report_md = (tmp_path / "REPORT.md").read_text()
+    assert "alpha from:" in report_md and "[index.html](index.html)" in report_md
+    page = (tmp_path / "index.html").read_text()
+    assert "Alpha from:" in page and page.count('class="query"') == 12

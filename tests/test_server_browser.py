@@ -135,7 +135,7 @@ def test_search_page_end_to_end(server, browser, tmp_path):
     page.on("pageerror", lambda exc: errors.append(str(exc)))
     page.goto(server + "/")
     page.wait_for_selector("body[data-ready='1']")
-    assert page.input_value("#alpha") == str(alpha0)
+    assert float(page.input_value("#alpha")) == pytest.approx(alpha0)
 
     # type a query, wait for the grid
     page.fill("#q", QUERY)

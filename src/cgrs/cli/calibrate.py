@@ -65,7 +65,7 @@ def calibrate(ctx: typer.Context,
     cross-validation on a train split; the result becomes the triple's default alpha."""
     from ..data import read_captions_jsonl
     from ..fusion.calibration import CalibrationSettings, default_calibration_path, write_calibration
-    from ..fusion.calibration import calibrate as run_calibrate
+    from ..pipeline.calibrate import calibrate as run_calibrate
 
     if not 0 < alpha_step <= 1:
         raise DataError(f"--alpha-step must be in (0, 1], got {alpha_step}")

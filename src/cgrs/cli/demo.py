@@ -18,7 +18,6 @@ PUBLISHED = ("Best published UCM-Captions text-to-image (CLIP ViT-B/32 fine-tune
 def run_demo(pipe: Pipeline, output: Path, query: str) -> EvalReport:
     """The embedded default on the demo gallery: recall tables, the alpha in use and where it came
     from, the alpha sweep, an example search, ``REPORT.md`` and the HTML report (``index.html``)."""
-    from ..fusion.calibration import resolve_fusion
     from ..report import report_from_prepared, sweep_for
 
     started = time.perf_counter()
@@ -27,12 +26,12 @@ def run_demo(pipe: Pipeline, output: Path, query: str) -> EvalReport:
     with progress_bars() as bars:
         prep = prepare(pipe, dataset, ks, bars)
     cfg = pipe.config
-    fusion = resolve_fusion(cfg, pipe.captioner, pipe.encoder.id, pipe.text_encoder.id)
+    fusion = pipe.fusion_settings()
     report = report_from(pipe, prep)
     print_report(report)
     out.print(f"fusion: {fusion.describe()}")
     out.print(PUBLISHED)
-    sweep = sweep_for(prep, fusion.normalization, cfg.top_k, [i / 20 for i in range(21)])
+    sweep = sweep_for(pipe, prep, [i / 20 for i in range(21)])
     output.mkdir(parents=True, exist_ok=True)
     sweep.plot(output / "alpha_sweep.png", "UCM-Captions val")
     example = pipe.search(prep.gallery, [query], alpha=fusion.alpha)[0]

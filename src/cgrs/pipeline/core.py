@@ -29,6 +29,7 @@ from ..factory import (
     open_embedding_store,
     validate_config,
 )
+from ..fusion.calibration import FusionSettings, resolve_fusion
 from ..index import EmbeddingStore, VectorIndex
 from ..index.store import encoder_slug
 from ..text import SentenceEncoder
@@ -36,7 +37,6 @@ from .config import PipelineConfig
 from .ranking import MISSING_CAPTION_SCORE, Candidates, Hit, Ranked, rank_candidates
 
 Progress = Callable[[int], None]
-PAPER_ALPHA = 0.3  # the paper's fusion weight, for captioners nobody calibrated
 
 
 @dataclass
@@ -49,15 +49,6 @@ class SearchResult:
 
     def as_dict(self) -> dict:
         return {"query": self.query, "hits": [hit.as_dict() for hit in self.hits], "timings_ms": self.timings_ms}
-
-
-@dataclass(frozen=True)
-class FusionSettings:
-    """The fusion a pipeline applies and where its alpha came from (flag/config, calibration, paper)."""
-
-    alpha: float
-    normalization: str
-    source: str
 
 
 class GalleryIndex:
@@ -241,17 +232,10 @@ class Pipeline:
     def fusion_settings(self, alpha: float | None = None) -> FusionSettings:
         """The alpha and normalisation fusion uses: an explicit ``alpha`` (argument, flag or config) wins,
         else the calibration stored with the captioner for this (encoder, captioner, text encoder), else
-        the paper's 0.3."""
-        cfg = self.config
-        if alpha is not None or cfg.alpha is not None:
-            return FusionSettings(float(cfg.alpha if alpha is None else alpha), cfg.normalization,
-                                  "argument" if alpha is not None else "flag or config")
-        try:
-            from ..fusion.calibration import resolve_fusion
-        except ImportError:  # calibration module not present: the paper's default
-            return FusionSettings(PAPER_ALPHA, cfg.normalization, f"paper default {PAPER_ALPHA}")
-        found = resolve_fusion(cfg, self.captioner, self.encoder.id, self.text_encoder.id)
-        return FusionSettings(float(found.alpha), found.normalization, found.source)
+        the paper's 0.3 (``cgrs.fusion.calibration.resolve_fusion``)."""
+        if alpha is not None:
+            return FusionSettings(float(alpha), self.config.normalization, "argument")
+        return resolve_fusion(self.config, self.captioner, self.encoder.id, self.text_encoder.id)
 
     def candidates(self, gallery: GalleryIndex, texts: Sequence[str], k: int | None = None, *,
                    captions: bool = True, query_vectors: np.ndarray | None = None,

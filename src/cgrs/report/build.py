@@ -8,8 +8,8 @@ from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
-from ..fusion.calibration import image_class
 from ..metrics import first_hit_ranks, recall_at_k
+from ..pipeline.calibrate import image_class
 from .html import write_report
 from .model import QueryExample, RankedImage, ReportData
 
@@ -92,12 +92,11 @@ def report_data_from_prepared(pipeline, prep, sweep=None, sample: int = 12, titl
     Returns:
         a ``ReportData`` for ``write_report``.
     """
-    from ..fusion.calibration import resolve_fusion
     from ..pipeline.evaluate import score
 
     dataset, gallery, cfg = prep.dataset, prep.gallery, pipeline.config
     if fusion is None:
-        fusion = resolve_fusion(cfg, pipeline.captioner, pipeline.encoder.id, pipeline.text_encoder.id)
+        fusion = pipeline.fusion_settings()
     ks = tuple(prep.ks)
     results = score(prep, fusion.alpha, fusion.normalization, cfg.top_k)["text_to_image"]
     ranked = prep.rank_t2i(fusion.alpha, fusion.normalization)
@@ -173,20 +172,12 @@ def report_from_prepared(pipeline, prep, out_dir: str | Path, sweep=None, sample
     return write_report(report_data_from_prepared(pipeline, prep, sweep, sample, **options), out_dir)
 
 
-def sweep_for(prep, normalization: str, top_k: int, alphas: Sequence[float] | None = None):
-    """The alpha sweep (a ``SweepResult``) over prepared candidates at one normalisation."""
-    from ..pipeline.evaluate import SweepResult, score
+def sweep_for(pipeline, prep, alphas: Sequence[float] | None = None):
+    """The alpha sweep (a ``SweepResult``) over prepared candidates, at the pipeline's normalisation."""
+    from ..pipeline.evaluate import sweep_alpha
 
     alphas = [round(i * 0.05, 2) for i in range(21)] if alphas is None else [float(a) for a in alphas]
-    table: dict[str, dict[str, list[float]]] = {}
-    coarse: dict[str, dict[str, float]] = {}
-    for alpha in alphas:
-        for protocol, stages in score(prep, alpha, normalization, top_k)["text_to_image"].items():
-            row = table.setdefault(protocol, {f"R@{k}": [] for k in prep.ks})
-            for k in prep.ks:
-                row[f"R@{k}"].append(float(stages["reranked"].recalls[k]))
-            coarse[protocol] = {f"R@{k}": float(stages["coarse"].recalls[k]) for k in prep.ks}
-    return SweepResult(alphas, table, coarse)
+    return sweep_alpha(pipeline, prep.dataset, alphas, prep.ks, prepared=prep)
 
 
 def write_evaluation_report(pipeline, dataset, out_dir: str | Path, ks: Sequence[int] = (1, 5, 10),
@@ -194,10 +185,9 @@ def write_evaluation_report(pipeline, dataset, out_dir: str | Path, ks: Sequence
                             sample: int = 12) -> Path:
     """``cgrs evaluate --report DIR``: prepare text-to-image (the stores make this cheap after an
     evaluation), sweep alpha at the fusion's normalisation, and write the report."""
-    from ..fusion.calibration import resolve_fusion
     from ..pipeline.evaluate import prepare
 
     prep = prepare(pipeline, dataset, ks, progress or (lambda _l, _t: (lambda _n: None)), directions=("text_to_image",))
-    fusion = resolve_fusion(pipeline.config, pipeline.captioner, pipeline.encoder.id, pipeline.text_encoder.id)
-    sweep = sweep_for(prep, fusion.normalization, pipeline.config.top_k)
+    fusion = pipeline.fusion_settings()
+    sweep = sweep_for(pipeline, prep)
     return report_from_prepared(pipeline, prep, out_dir, sweep, sample, fusion=fusion)

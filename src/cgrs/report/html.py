@@ -148,6 +148,8 @@ def write_report(data: ReportData, out_dir: str | Path) -> Path:
         (out / "thumbs").mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise DataError(f"--report {out}: cannot create the report folder ({exc.strerror})") from exc
+    for stale in (out / "thumbs").glob("*.jpg"):     # thumbnails of an earlier report in this folder
+        stale.unlink()
     thumbs: dict[str, str | None] = {}
     for example in data.examples:
         for item in [*example.coarse, *example.reranked]:
@@ -165,13 +167,25 @@ def write_report(data: ReportData, out_dir: str | Path) -> Path:
              + "</div>",
              f"<div class='fusion'>Fusion: top-{data.top_k} candidates re-ranked by <b>alpha {data.alpha:g}</b> &times; coarse + "
              f"(1 - alpha) &times; caption score, coarse normalisation <code>{_e(data.normalization)}</code>. "
-             f"Alpha from: <b>{_e(data.fusion_source)}</b>.</div>"]
+             f"Alpha from: <b>{_e(data.fusion_source)}</b>."
+             + (" With alpha 1 the reranked order is the coarse order: captions are shown but move nothing." if data.alpha >= 1
+                else " With alpha 0 only the caption score orders the candidates." if data.alpha <= 0 else "")
+             + "</div>"]
     for note in data.notes:
         parts.append(f"<p class='meta'>{_e(note)}</p>")
     parts += ["<h2>Recall@K, coarse vs reranked</h2>", _recall_table(data)]
+    if data.examples:
+        parts += [f"<h2>Sample queries: coarse top-{len(data.examples[0].coarse)} and reranked top-"
+                  f"{len(data.examples[0].reranked)}</h2>",
+                  "<p class='legend'>Green frame: a relevant image"
+                  + (f" ({_e(data.relevance_protocol)} protocol)" if data.relevance_protocol else "")
+                  + ". Badge: final rank and the rank before captions. Below each reranked image: the caption that "
+                  "moved it and its scores.</p>"]
+        parts += [_example(example, thumbs) for example in data.examples]
     if data.curves:
         plots.recall_curves(data.curve_ks, data.curves, out / "recall_curves.png", data.dataset)
-        parts.append("<img class='plot' src='recall_curves.png' alt='recall@K curves, coarse vs reranked'>")
+        parts += ["<h2>Recall@K curves, coarse vs reranked</h2>",
+                  "<img class='plot' src='recall_curves.png' alt='recall@K curves, coarse vs reranked'>"]
     if data.per_class:
         metric = f"R@{data.ks[0]}" if len(data.ks) == 1 else f"R@{data.ks[1]}"
         plots.per_class_bars(data.per_class, metric, out / "per_class.png",
@@ -187,14 +201,6 @@ def write_report(data: ReportData, out_dir: str | Path) -> Path:
                   + ". Choosing alpha here would fit it to the data it is measured on; the alpha in use comes from "
                   f"{_e(data.fusion_source)}.</p>",
                   "<img class='plot' src='alpha_sweep.png' alt='alpha sweep'>"]
-    if data.examples:
-        parts += [f"<h2>Sample queries: coarse top-{len(data.examples[0].coarse)} and reranked top-"
-                  f"{len(data.examples[0].reranked)}</h2>",
-                  "<p class='legend'>Green frame: a relevant image"
-                  + (f" ({_e(data.relevance_protocol)} protocol)" if data.relevance_protocol else "")
-                  + ". Badge: final rank and the rank before captions. Below each reranked image: the caption that "
-                  "moved it and its scores.</p>"]
-        parts += [_example(example, thumbs) for example in data.examples]
     parts.append("</body></html>")
     path = out / "index.html"
     path.write_text("\n".join(parts), encoding="utf-8")
