@@ -84,7 +84,7 @@ def test_resolve_fusion_order(tmp_path):
     cfg = PipelineConfig(cache_dir=tmp_path, captioner="openai:gpt-4o")
     args = ("openai:gpt-4o-t0-m256", "lite:a@1", "minilm:b")
     uncalibrated = resolve_fusion(cfg, *args)
-    assert (uncalibrated.alpha, uncalibrated.normalization) == (PAPER_ALPHA, "none")
+    assert (uncalibrated.alpha, uncalibrated.normalization) == (PAPER_ALPHA, "auto")  # the ranking core resolves "auto" per candidate list
     assert uncalibrated.source == "paper default 0.3 (uncalibrated captioner)"
 
     key = calibration_key(cfg, *args)
@@ -102,7 +102,7 @@ def test_resolve_fusion_order(tmp_path):
     assert (none.alpha, none.normalization) == (0.8, "none") and none.source.startswith("calibrated:")
     # an explicit alpha (flag or config) always wins
     explicit = resolve_fusion(cfg.model_copy(update={"alpha": 0.3}), *args)
-    assert (explicit.alpha, explicit.normalization, explicit.source) == (0.3, "none", "--alpha/config")
+    assert (explicit.alpha, explicit.normalization, explicit.source) == (0.3, "auto", "--alpha/config")
     # another triple (here: another top-k) is not calibrated by this entry
     other = resolve_fusion(cfg.model_copy(update={"top_k": 10}), *args)
     assert other.alpha == PAPER_ALPHA and "holds no entry for this triple" in other.source

@@ -45,7 +45,6 @@ from typing import Callable
 
 import numpy as np
 from PIL import Image
-from scipy import ndimage, signal
 
 from ..errors import DataError
 from .dataset import Dataset, GalleryImage
@@ -83,6 +82,8 @@ def _disk(radius: float, alias_blur: float) -> np.ndarray:
     xx, yy = np.meshgrid(grid, grid)
     disk = (xx ** 2 + yy ** 2 <= radius ** 2).astype(np.float64)
     reach = 1 if radius <= 8 else 2
+    from scipy import ndimage  # imported here: scipy is only needed when corrupting
+
     disk = ndimage.gaussian_filter(disk, alias_blur, truncate=reach / alias_blur, mode="mirror")
     return disk / disk.sum()
 
@@ -91,6 +92,8 @@ def _convolve(x: np.ndarray, kernel: np.ndarray) -> np.ndarray:
     """Each channel convolved with ``kernel``, borders mirrored (OpenCV's default), same size out."""
     ph, pw = kernel.shape[0] // 2, kernel.shape[1] // 2
     padded = np.pad(x, ((ph, ph), (pw, pw), (0, 0)), mode="reflect")
+    from scipy import signal
+
     return signal.fftconvolve(padded, kernel[:, :, None], mode="valid", axes=(0, 1)).astype(np.float32)
 
 
@@ -148,6 +151,8 @@ def _fog(x: np.ndarray, s: int, rng: np.random.Generator, scale: float) -> np.nd
     h, w = x.shape[:2]
     haze = plasma_fractal(256, decay, rng)
     if (h, w) != haze.shape:
+        from scipy import ndimage
+
         haze = ndimage.zoom(haze, (h / 256, w / 256), order=1)[:h, :w]
     top = x.max()
     return (x + strength * haze[:, :, None].astype(np.float32)) * top / (top + strength)
