@@ -105,10 +105,15 @@ def ratio(result: dict, a: str, b: str) -> float:
     return statistics.median(tb / ta for ta, tb in zip(result["times"][a], result["times"][b]))
 
 
-def idle_verdict(before: tuple[float, ...], after: tuple[float, ...], cores: int | None = os.cpu_count()) -> str:
-    """"idle", or "not idle" when the 1-minute load average before or after exceeds half the cores."""
+def idle_verdict(before: tuple[float, ...], after: tuple[float, ...], cores: int | None = os.cpu_count(),
+                 own_threads: int | None = None) -> str:
+    """"idle", or "not idle" when other work was running: the 1-minute load average before the run
+    exceeds half the cores, or the one after exceeds half the cores plus the benchmark's own threads
+    (``own_threads``, default: the cores, as torch and FAISS use them all; a run that keeps every core
+    busy for a minute lifts the load average by that much by itself)."""
     limit = (cores or 1) / 2
-    return "not idle" if any(load[0] > limit for load in (before, after)) else "idle"
+    own = (cores or 1) if own_threads is None else own_threads
+    return "not idle" if before[0] > limit or after[0] > limit + own else "idle"
 
 
 def header_markdown(info: dict, before: tuple[float, ...], after: tuple[float, ...]) -> list[str]:
@@ -120,5 +125,6 @@ def header_markdown(info: dict, before: tuple[float, ...], after: tuple[float, .
              f"Software: Python {info['python']}, numpy {info['numpy']}, torch {info['torch']} "
              f"(CPU capability {info['torch_cpu_capability']}, {info['torch_threads']} threads), faiss {info['faiss']}.",
              f"Load average (1/5/15 min): {fmt(before)} before, {fmt(after)} after: **{verdict}**"
-             + ("" if verdict == "idle" else " (above half the cores: do not quote these times)") + "."]
+             + ("" if verdict == "idle" else " (other work was running: do not quote these times)")
+             + " (idle: load before <= half the cores, after <= half the cores plus the benchmark's own threads)."]
     return lines

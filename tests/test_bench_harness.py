@@ -33,7 +33,9 @@ def test_machine_info_load_and_verdict():
     load = harness.load_average()
     assert len(load) == 3
     assert harness.idle_verdict((0.5, 0, 0), (0.9, 0, 0), cores=2) == "idle"
-    assert harness.idle_verdict((0.5, 0, 0), (1.1, 0, 0), cores=2) == "not idle"
+    assert harness.idle_verdict((0.5, 0, 0), (2.9, 0, 0), cores=2) == "idle"        # its own 2 threads
+    assert harness.idle_verdict((1.1, 0, 0), (0.9, 0, 0), cores=2) == "not idle"    # busy before it started
+    assert harness.idle_verdict((0.5, 0, 0), (3.1, 0, 0), cores=2) == "not idle"    # other work during it
     lines = harness.header_markdown(info, (0.1, 0.1, 0.1), (50.0, 9.0, 9.0))
     assert any("not idle" in line for line in lines) and any(info["cpu"] in line for line in lines)
     assert any("idle**" in line for line in harness.header_markdown(info, (0, 0, 0), (0, 0, 0)))

@@ -129,7 +129,7 @@ def test_short_training_run_writes_a_loadable_model_and_caches_features(tmp_path
         assert (model / name).is_file()
     assert (model / "heads.safetensors").stat().st_size < 2_000_000          # small heads, no backbone inside
     card = (model / "MODEL_CARD.md").read_text()
-    assert "pytest" in card and "text-to-image" in card and "ceiling" in card
+    assert "pytest" in card and "text-to-image" in card and "maximum achievable" in card
     assert set(result["val"]["recall"]) == {"strict", "sentence"}
 
     encoder = LiteEncoder(model, device="cpu")

@@ -87,6 +87,9 @@ SUPER_GROUPS_PER_K = 8
 DEFAULT_MAX_CANDIDATES = 256
 # Up to this many multiply-adds every pair is simply scored exactly (float64 sums), with no scan.
 SMALL_MACS = 1 << 20
+# A gallery of at most this many rows is scored whole in fp32 (one matrix product), and only the
+# candidates the fp32 error bound cannot rule out are re-scored: the scan's grouping costs more there.
+DENSE_ROWS = 8192
 # Below this many multiply-adds a search runs on one thread: waking a thread pool costs more than the
 # work (and far more when other jobs preempt the pool's threads, as on a shared machine).
 SINGLE_THREAD_MACS = 1 << 24
@@ -529,6 +532,32 @@ def _small_exact(queries: np.ndarray, gal: PreparedGallery, k: int) -> tuple[np.
     return np.take_along_axis(scores, rows, axis=1), rows
 
 
+def _dense_exact(queries: np.ndarray, gal: PreparedGallery, k: int) -> tuple[np.ndarray, np.ndarray] | None:
+    """A gallery small enough to score whole: fp32 products of every pair, then each query's rows within
+    twice the fp32 error bound of its k-th score re-scored exactly (float64 sums, as ``_rescore``) and
+    ordered as everywhere (score descending, equal scores the higher row first). None when some query
+    keeps too many candidates (bulk near-ties): then the caller scans."""
+    gallery = np.concatenate([np.asarray(s, dtype=np.float32) for s in gal.shards]) if len(gal.shards) > 1 \
+        else np.asarray(gal.shards[0], dtype=np.float32)
+    q = torch.from_numpy(np.ascontiguousarray(queries))
+    d = max(1, gal.dim)
+    gamma = d * _U32 / (1 - d * _U32)
+    with torch.inference_mode(), _fp32_matmul():
+        scores = q @ _as_tensor(gallery).T
+        kth = torch.topk(scores, k, dim=1, sorted=False).values.min(dim=1).values
+        # |fl(q.g) - q.g| <= gamma_d |q| |g| for each pair (fp32 sums), so a row whose fp32 score is below
+        # the k-th fp32 score by more than twice that cannot be in the exact top k
+        slack = 2 * (gamma + 2 * _U32) * torch.linalg.vector_norm(q.double(), dim=1) * gal.max_norm * _SAFETY + 2.0 ** -100
+        floor = (kth.double() - slack).float()
+        width = int((scores >= floor[:, None]).sum(dim=1).max())
+        if width > max(4 * k, 64):
+            return None
+        rows = torch.topk(scores, width, dim=1, sorted=False).indices.numpy()
+    exact = np.einsum("qmd,qd->qm", gallery[rows], queries, dtype=np.float64, casting="safe").astype(np.float32)
+    order = np.lexsort((-rows, -exact), axis=1)[:, :k] if width > 1 else np.zeros((len(rows), k), np.int64)
+    return np.take_along_axis(exact, order, axis=1), np.take_along_axis(rows, order, axis=1).astype(np.int64)
+
+
 def exact_search(queries: np.ndarray, gallery: np.ndarray | Sequence[np.ndarray] | PreparedGallery, k: int,
                  query_batch: int | None = None, gallery_block: int | None = None,
                  release: bool | None = None, precision: Precision = "auto",
@@ -580,6 +609,13 @@ def exact_search(queries: np.ndarray, gallery: np.ndarray | Sequence[np.ndarray]
         if stats is not None:
             stats.update(info, precision="float64 (small)")
         return _small_exact(queries, gal, k)
+    if total <= DENSE_ROWS and (direct_macs is None or direct_macs > 0):
+        with _threads(1 if small else None):
+            found = _dense_exact(queries, gal, k)
+        if found is not None:
+            if stats is not None:
+                stats.update(info, precision="fp32 (dense, exact re-score)")
+            return found
     with torch.inference_mode(), _threads(1 if small else None), _fp32_matmul():
         scores, rows, failed = _scan(queries, gal, k, precision, max_groups, query_batch, gallery_block, release)
         if precision == "bf16" and failed.any():
