@@ -85,9 +85,12 @@ def main() -> None:
         print(r, flush=True)
         rows.append([r["pooling"], r["normalization"], r["batched_ms"], r["single_ms"], r["lookup_ms"],
                      "yes" if max(r["batched_ms"], r["single_ms"]) < 1.0 else "NO"])
+    load_end = load_average()
+    from harness import idle_verdict
+
+    verdict = idle_verdict(tuple(float(x) for x in load_start.split("/")), tuple(float(x) for x in load_end.split("/")))
     body = "\n".join([
-        f"Software: {software()}. Load average {load_start} at start, {load_average()} at the end "
-        "(the CPUs were shared with other jobs).",
+        f"Software: {software()}. Load average {load_start} at start, {load_end} at the end: **{verdict}**.",
         "",
         f"Caption scores + fusion + re-sort (`rank_candidates`) over the top {TOP_K} stage-1 candidates of each of {N_QUERIES:,} queries on a "
         f"{N:,}-image gallery; cached {D_TEXT}-d caption embeddings; alpha 0.3. Batched: all queries in one "
