@@ -114,7 +114,7 @@ def _recall_table(data: ReportData) -> str:
             rows.append(f"<tr><td class='l'>{_e(protocol)}</td><td class='l'>{_e(stage)}</td>{''.join(cells)}<td>{mean:.2f}</td></tr>")
         if protocol in data.ceiling:
             cells = "".join(f"<td>{data.ceiling[protocol].get(k, float('nan')):.2f}</td>" for k in keys)
-            rows.append(f"<tr><td class='l'>{_e(protocol)}</td><td class='l'><i>ceiling (duplicate captions)</i></td>{cells}<td></td></tr>")
+            rows.append(f"<tr><td class='l'>{_e(protocol)}</td><td class='l'><i>maximum achievable (duplicate captions)</i></td>{cells}<td></td></tr>")
     rows.append("</table>")
     return "".join(rows)
 

@@ -26,6 +26,7 @@ from typing import Any, Callable, Generic, Hashable, TypeVar
 
 import cachetools
 
+from ..fusion import resolve_normalization
 from ..pipeline import GalleryIndex, Pipeline
 from ..pipeline.ranking import Candidates, rank_candidates
 
@@ -119,7 +120,9 @@ class SearchService:
 
     @property
     def normalization(self) -> str:
-        return self.fusion.normalization
+        """The concrete normalisation of this service's candidate lists ("auto" resolved: a server's lists
+        are rescored exactly when a rescorer is configured)."""
+        return resolve_normalization(self.fusion.normalization, bool(self.config.rescorer))
 
     @property
     def default_k(self) -> int:
