@@ -49,9 +49,9 @@ def main() -> None:
     strict = report.summary()["strict"]
     rows = ["| | R@1 | R@5 | R@10 |", "|---|---|---|---|"]
     for name, values in (("lite coarse", strict["coarse"]), ("target for coarse", TARGET_COARSE),
-                         ("lite + caption rerank (alpha 0.3)", strict["reranked"]),
+                         (f"lite + caption rerank (alpha {report.fusion['alpha']:g})", strict["reranked"]),
                          ("best published (test split)", PUBLISHED),
-                         ("ceiling (duplicate captions)", report.ceiling.get("strict", {}))):
+                         ("maximum achievable (duplicate captions)", report.ceiling.get("strict", {}))):
         rows.append(f"| {name} | " + " | ".join(f"{values.get(k, float('nan')):.2f}" for k in ("R@1", "R@5", "R@10")) + " |")
     best = {}
     for name, result in (("whole", sweep), ("max", line_sweep)):
@@ -62,7 +62,8 @@ def main() -> None:
     se = sampling_error(strict["coarse"]["R@1"], n)
     body = "\n".join([
         f"`cgrs evaluate --data {_shown(args.data)} --split {args.split}` with the embedded default "
-        f"(encoder `{encoder_id}`, captioner `{captioner_id}`, alpha 0.3, top-20, no normalisation), "
+        f"(encoder `{encoder_id}`, captioner `{captioner_id}`, alpha {report.fusion['alpha']:g} "
+        f"({report.fusion['source']}), top-20, normalisation {report.fusion['normalization']}), "
         f"from an empty cache: {elapsed:.0f} s.",
         "", "Text-to-image, strict protocol:", "", *rows, "",
         f"Targets (issue 2): coarse >= {' / '.join(f'{v:g}' for v in TARGET_COARSE.values())}: "

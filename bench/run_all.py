@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-ORDER = ["quality", "errors", "attempts", "search", "rerank", "lite", "openai_captioner", "server", "scale", "geotext"]
+ORDER = ["quality", "errors", "robustness", "attempts", "search", "embed", "startup", "rerank", "lite", "openai_captioner", "server", "scale", "geotext"]
 
 
 def assemble() -> Path:
