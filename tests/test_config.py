@@ -3,6 +3,7 @@ from pathlib import Path
 import pytest
 
 from cgrs.errors import DataError
+from cgrs.fusion import resolve_normalization
 from cgrs.pipeline import PipelineConfig
 
 
@@ -10,9 +11,9 @@ def test_defaults_are_the_paper_and_the_embedded_models():
     cfg = PipelineConfig()
     assert (cfg.encoder, cfg.captioner, cfg.text_encoder, cfg.index) == ("lite", "retrieval", "minilm", "exact")
     assert (cfg.top_k, cfg.alpha) == (20, None)  # None: the calibrated alpha, else the paper's 0.3
-    assert cfg.resolved_normalization() == "none"
-    assert PipelineConfig(rescorer="geotext-itm:x.pth").resolved_normalization() == "minmax"
-    assert PipelineConfig(normalization="zscore", rescorer="x").resolved_normalization() == "zscore"
+    assert resolve_normalization(cfg.normalization, rescored=bool(cfg.rescorer)) == "none"
+    assert resolve_normalization("auto", rescored=True) == "minmax"  # with a rescorer
+    assert resolve_normalization("zscore", rescored=True) == "zscore"
 
 
 def test_toml_values_and_flag_overrides(tmp_path):

@@ -24,11 +24,11 @@ from __future__ import annotations
 
 import functools
 import json
-import re
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Sequence
 
+from ..encoders.lite import without_precision
 from ..errors import DataError
 
 PAPER_ALPHA = 0.3
@@ -89,21 +89,13 @@ class CalibrationResult:
 
 
 # -- resolving the fusion a command uses ---------------------------------------------------------------
-_PRECISION_TAG = re.compile(r"\+(?:image|text)-(?:fp32|fp16|bf16)")
-
-
-def model_id(encoder_id: str) -> str:
-    """An encoder id without its compute-precision tag (``lite:default+image-fp16+text-bf16@h`` ->
-    ``lite:default@h``): the same weights in reduced precision stay within cosine 0.999 of fp32, and
-    the precision ``auto`` picks depends on the CPU, so a calibration holds for every precision."""
-    return _PRECISION_TAG.sub("", encoder_id)
-
-
 def calibration_key(config, captioner, encoder_id: str, text_encoder_id: str) -> dict[str, Any]:
-    """What a calibration is valid for: the triple's ids plus the settings that change the fused lists."""
+    """What a calibration is valid for: the triple's ids plus the settings that change the fused lists. The
+    encoder id drops its compute-precision tag: the precision ``auto`` picks depends on the CPU, and the
+    reduced-precision embeddings stay within cosine 0.999 of fp32, so a calibration holds for each."""
     captioner_id = captioner if isinstance(captioner, str) else captioner.id
     prompt_hash = None if isinstance(captioner, str) else getattr(captioner, "prompt_hash", None)
-    return {"encoder": model_id(encoder_id), "captioner": _base_captioner_id(captioner_id), "text_encoder": text_encoder_id,
+    return {"encoder": without_precision(encoder_id), "captioner": _base_captioner_id(captioner_id), "text_encoder": text_encoder_id,
             "rescorer": config.rescorer, "top_k": int(config.top_k), "caption_pooling": config.caption_pooling,
             "prompt_hash": prompt_hash}
 

@@ -109,11 +109,6 @@ class PipelineConfig(BaseModel):
     def embedding_dir(self) -> Path:
         return self.cache_dir / "embeddings"
 
-    def resolved_normalization(self) -> str:
-        if self.normalization != "auto":
-            return self.normalization
-        return "minmax" if self.rescorer else "none"
-
     @classmethod
     def load(cls, path: str | Path | None = None, **overrides: Any) -> PipelineConfig:
         """Values from a TOML file (top level or a ``[pipeline]`` table), then ``overrides`` that are not None."""

@@ -44,22 +44,6 @@ class Prepared:
     i2t_deep: np.ndarray | None = None      # image -> query rows, deep ITC order
     timings: dict[str, float] = field(default_factory=dict)
 
-    @property
-    def t2i_sem(self) -> np.ndarray:
-        return self.t2i.caption
-
-    @property
-    def i2t_rows(self) -> np.ndarray:
-        return self.i2t_deep if self.i2t_deep is not None else np.zeros((0, 0), np.int64)
-
-    @property
-    def i2t_itc(self) -> np.ndarray:
-        return self.i2t.itc if self.i2t is not None else np.zeros((0, 0), np.float32)
-
-    @property
-    def i2t_sem(self) -> np.ndarray:
-        return self.i2t.caption if self.i2t is not None else np.zeros((0, 0), np.float32)
-
     def rank_t2i(self, alpha: float, normalization: str) -> Ranked:
         """The text-to-image ranking for one alpha (through the ranking core)."""
         return rank_candidates(self.t2i, alpha, normalization)

@@ -10,15 +10,12 @@ import numpy as np
 
 from ..metrics import first_hit_ranks, recall_at_k
 from ..pipeline.calibrate import image_class
+from ..pipeline.ranking import MISSING_CAPTION_SCORE, extend
 from .html import write_report
 from .model import QueryExample, RankedImage, ReportData
 
 SHOW = 5                      # thumbnails per row (the paper's qualitative figure shows five)
 MAX_CLASSES = 60              # per-class recall only when the ids name few classes (UCM: 21)
-
-
-def _extend(rows: np.ndarray, deep: np.ndarray) -> np.ndarray:
-    return rows if deep.shape[1] <= rows.shape[1] else np.concatenate([rows, deep[:, rows.shape[1]:]], axis=1)
 
 
 def pick_queries(coarse_rank: np.ndarray, final_rank: np.ndarray, sample: int, seed: int = 0,
@@ -101,10 +98,10 @@ def report_data_from_prepared(pipeline, prep, sweep=None, sample: int = 12, titl
     results = score(prep, fusion.alpha, fusion.normalization, cfg.top_k)["text_to_image"]
     ranked = prep.rank_t2i(fusion.alpha, fusion.normalization)
     deep = prep.t2i_itc.rows
-    reranked_rows = _extend(ranked.rows, deep)
+    reranked_rows = extend(ranked.rows, deep)
     stages_rows = {"coarse": deep}
     if prep.t2i.rescored:
-        stages_rows["rescored"] = _extend(prep.t2i.rows, deep)
+        stages_rows["rescored"] = extend(prep.t2i.rows, deep)
     stages_rows["reranked"] = reranked_rows
 
     curve_ks = list(range(1, deep.shape[1] + 1))
@@ -138,7 +135,7 @@ def report_data_from_prepared(pipeline, prep, sweep=None, sample: int = 12, titl
             j = where[row]
             sem = float(ranked.caption[q, j])
             return RankedImage(gallery.ids[row], Path(gallery.images[row].path), float(ranked.coarse[q, j]),
-                               sem if sem > -1.0 else None, float(ranked.final[q, j]), caption,
+                               sem if sem > MISSING_CAPTION_SCORE else None, float(ranked.final[q, j]), caption,
                                int(ranked.coarse_rank[q, j]), j + 1, row in rel)
 
         examples.append(QueryExample(dataset.queries[q].query_id, dataset.queries[q].text,
