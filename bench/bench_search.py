@@ -1,4 +1,4 @@
-"""Stage-1 search speed: FAISS IndexFlatIP vs cgrs ``exact`` in fp32 and in certified bf16, in one run.
+"""Stage-1 search speed: FAISS IndexFlatIP vs cgrs ``exact`` in fp32 and at ``auto`` precision, in one run.
 
 Galleries: random unit vectors of 51,355 x 256 (GeoText-1652's drone test gallery) and 1,000,000 x 256
 with 1,000 random unit queries; real ``lite`` embeddings of the demo gallery with 1,000 of its captions
@@ -30,7 +30,7 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 from _search_common import random_gallery, table  # noqa: E402
 from cgrs.index import ExactIndex  # noqa: E402
-from cgrs.index.exact import DEFAULT_GALLERY_BLOCK, DEFAULT_QUERY_BATCH, GROUP  # noqa: E402
+from cgrs.index.exact import DEFAULT_GALLERY_BLOCK, DEFAULT_QUERY_BATCH, GROUP, cpu_features  # noqa: E402
 from common import RESULTS, stamp  # noqa: E402
 from harness import header_markdown, interleaved, load_average, machine_info, ratio  # noqa: E402
 
@@ -79,11 +79,13 @@ def methods_for(gallery: np.ndarray):
     flat.add(gallery)
     exact32 = ExactIndex(precision="fp32")
     exact32.build(gallery)
-    exact16 = ExactIndex(precision="bf16")
-    exact16.build(gallery)
+    auto = ExactIndex(precision="auto")  # what users get: bf16 where native, else fp32 batches + fp16 few queries
+    auto.build(gallery)
+    scan = auto.describe()["scan"]
+    name = f"cgrs exact auto (batch {scan['batch']}, one query {scan['1 query']}; certified)"
     return {"FAISS IndexFlatIP": lambda q: flat.search(q, K)[1],
             "cgrs exact fp32": lambda q: exact32.search(q, K)[1],
-            "cgrs exact bf16 (certified)": lambda q: exact16.search(q, K)[1]}, exact16
+            name: lambda q: auto.search(q, K)[1]}, auto
 
 
 def bench_gallery(label: str, gallery: np.ndarray, queries: np.ndarray, single: int, rounds: int) -> dict:
@@ -136,8 +138,11 @@ def render(info: dict, before, after, results: list[dict]) -> str:
         "",
         f"k = {K}. Methods interleaved over rounds (median of per-round ratios; x FAISS > 1 = faster than FAISS "
         "IndexFlatIP). cgrs exact: query batches of "
-        f"{DEFAULT_QUERY_BATCH}, gallery blocks of {DEFAULT_GALLERY_BLOCK:,} rows, groups of {GROUP} columns; bf16: "
-        "oneDNN scan, candidates certified by the error bound, re-scored exactly (cgrs/index/exact.py). "
+        f"{DEFAULT_QUERY_BATCH}, gallery blocks of {DEFAULT_GALLERY_BLOCK:,} rows, groups of {GROUP} columns; auto: "
+        "the scan precision `resolve_precision` picks on this CPU (bf16 oneDNN where native; else fp32 batches "
+        f"through {cpu_features()['fp32_gemm']} and an fp16 copy for one query), candidates certified by the "
+        "error bound, re-scored exactly (cgrs/index/exact.py). Forced bf16 is left out where bf16 is not "
+        "native (emulated: about 7x slower than fp32). "
         "\"identical\": share of queries whose ordered top-10 equals fp32 brute force (float64 products rounded "
         "to float32, ties: higher row first); FAISS may order near-equal scores differently.",
         "",
@@ -147,9 +152,9 @@ def render(info: dict, before, after, results: list[dict]) -> str:
                 m["batched_qps"], m["speedup_batched"], m["single_ms"], m["speedup_single"], m["identical_top10"]]
                for r in results for m in r["rows"]]),
         "",
-        "bf16 queries that fell back to the fp32 scan (the bound could not certify their k-th place): "
-        + "; ".join(f"{r['label']} {r['bf16_fallback'].get('fallback_fp32', 0)} of {r['queries']:,}" for r in results)
-        + ".",
+        "auto queries that fell back to the fp32 scan (the bound could not certify their k-th place), in the "
+        "batched call: " + "; ".join(f"{r['label']} {r['bf16_fallback'].get('fallback_fp32', 0)} of {r['queries']:,} "
+                                    f"(scan {r['bf16_fallback'].get('precision', '?')})" for r in results) + ".",
     ]
     return "\n".join(lines)
 

@@ -21,7 +21,7 @@ import time
 from pathlib import Path
 from typing import Callable
 
-FLAGS = ("avx2", "avx512f", "avx512_bf16", "avx512_fp16", "amx_tile", "amx_bf16", "amx_int8")
+FLAGS = ("avx2", "f16c", "avx512f", "avx512_bf16", "avx512_fp16", "amx_tile", "amx_bf16", "amx_int8")
 
 
 def _cpuinfo() -> tuple[str, set[str]]:

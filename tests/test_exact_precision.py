@@ -13,10 +13,10 @@ import torch
 
 from cgrs.errors import DataError
 from cgrs.index import INDEXES, ExactIndex, exact_search
-from cgrs.index.exact import GROUP, _bound, cpu_features, prepare_gallery, resolve_precision
+from cgrs.index.exact import FEW_QUERIES, GROUP, _bound, cpu_features, fp32_gemm, prepare_gallery, resolve_precision
 
 K = 10
-PRECISIONS = ["bf16", "fp32"]
+PRECISIONS = ["bf16", "fp16", "fp32"]
 
 
 def unit(x: np.ndarray) -> np.ndarray:
@@ -97,7 +97,7 @@ def test_zero_rows_and_zero_query(precision):
     scores, rows = exact_search(all_queries, gallery, K, precision=precision, direct_macs=0)
     assert rows[-1].tolist() == list(range(len(gallery) - 1, len(gallery) - 1 - K, -1))  # all ties: highest rows
     assert set(rows[0].tolist()) <= set(range(700, 700 + zeros)) and np.all(scores[0] == 0)  # the zero rows, tied at 0
-    assert stats["fallback_fp32" if precision == "bf16" else "fallback_alone"] >= 1
+    assert stats["fallback_fp32" if precision != "fp32" else "fallback_alone"] >= 1
 
 
 @pytest.mark.parametrize("precision", PRECISIONS)
@@ -128,18 +128,23 @@ def test_fallback_triggers_and_stays_exact():
 def test_bound_holds_on_real_products():
     """The stated bound |bf16 scan score - q.g| <= A + B|a| on unit and unnormalised vectors."""
     rng = np.random.default_rng(5)
-    for scale, d in ((1.0, 256), (37.0, 256), (1.0, 1024)):  # 1024: oneDNN blocks the sum, still in fp32
+    cases = [(p, scale, d) for p in ("bf16", "fp16") for scale, d in ((1.0, 256), (37.0, 256), (1.0, 1024))]
+    for precision, scale, d in cases:  # 1024: oneDNN blocks the sum, still in fp32
         gallery = (unit(rng.standard_normal((4000, d))) * rng.uniform(0.5, 1.5, (4000, 1)) * scale).astype(np.float32)
         queries = unit(rng.standard_normal((64, d)))
-        gal = prepare_gallery(gallery, "bf16")
+        gal = prepare_gallery(gallery, precision)
         q32 = torch.from_numpy(queries)
-        a_bound, b_bound = _bound(q32.double(), q32.bfloat16(), gal, "bf16")
-        approx = (q32.bfloat16() @ gal.scan.T).double()
+        qscan = q32.to(gal.scan.dtype)
+        a_bound, b_bound = _bound(q32.double(), qscan, gal, precision)
+        products = [(qscan @ gal.scan.T).double()]
+        if precision == "fp16":  # the few-query path's matrix-vector products too
+            products.append(torch.stack([torch.mv(gal.scan, qscan[i]) for i in range(8)]).double())
         exact = torch.from_numpy(queries.astype(np.float64) @ gallery.astype(np.float64).T)
-        error = (approx - exact).abs()
-        limit = a_bound[:, None] + b_bound * approx.abs()
-        assert bool((error <= limit).all())
-        assert float((error / limit).max()) > 0.05  # and it is not vacuous
+        for approx in products:
+            error = (approx - exact[:len(approx)]).abs()
+            limit = a_bound[:len(approx), None] + b_bound * approx.abs()
+            assert bool((error <= limit).all()), precision
+            assert float((error / limit).max()) > 0.05  # and it is not vacuous
 
 
 def test_index_precision_option_and_memory_mapped_gallery(tmp_path):
@@ -148,15 +153,17 @@ def test_index_precision_option_and_memory_mapped_gallery(tmp_path):
     np.save(path, gallery)
     mapped = np.load(path, mmap_mode="r")
     results = {}
-    for precision in ("auto", "bf16", "fp32"):
+    for precision in ("auto", "bf16", "fp16", "fp32"):
         index = INDEXES.create("exact", precision=precision)
         index.build(mapped)
-        assert index.size == len(gallery) and index.describe()["precision"] in ("bf16", "fp32")
+        assert index.size == len(gallery) and index.describe()["precision"] == precision
+        assert index.describe()["copy"] == (precision if precision != "auto" else
+                                            ("bf16" if cpu_features()["native_bf16"] else "fp16"))
         assert isinstance(index._gallery.shards[0], np.memmap)  # the fp32 rows stay memory-mapped
         if index.precision == "bf16":
             assert index._gallery.scan.dtype == torch.bfloat16 and index._gallery.nbytes_scan == gallery.nbytes // 2
         results[precision] = index.search(queries, K)
-    for precision in ("bf16", "fp32"):
+    for precision in ("bf16", "fp16", "fp32"):
         np.testing.assert_array_equal(results[precision][1], oracle(queries, gallery, K)[1])
         np.testing.assert_array_equal(results[precision][0], results["auto"][0])
     one = ExactIndex(precision="bf16")
@@ -164,17 +171,62 @@ def test_index_precision_option_and_memory_mapped_gallery(tmp_path):
     for q in range(len(queries)):  # one query at a time: the block-diagonal bf16 product, and the index
         stats: dict = {}
         single = exact_search(queries[q], one._gallery, K, stats=stats, direct_macs=0)
-        assert stats["precision"] == "bf16"
+        assert stats["precision"] == "bf16"  # a kept bf16 copy scans few queries whatever the CPU
         np.testing.assert_array_equal(single[1][0], results["fp32"][1][q])
         np.testing.assert_array_equal(one.search(queries[q], K)[1][0], results["fp32"][1][q])
 
 
 def test_precision_names_and_cpu_detection():
     features = cpu_features()
-    assert set(features) == {"capability", "flags", "native_bf16"}
+    assert set(features) == {"vendor", "capability", "flags", "native_bf16", "fp32_gemm"}
     assert resolve_precision("auto") == ("bf16" if features["native_bf16"] else "fp32")
+    assert resolve_precision("auto", 1) == ("bf16" if features["native_bf16"] else "fp16")
+    assert resolve_precision("auto", 1000) == resolve_precision("auto")
     assert resolve_precision("fp32") == "fp32"
+    assert fp32_gemm("GenuineIntel") == "torch" and fp32_gemm("AuthenticAMD") == "numpy"
     with pytest.raises(DataError, match="precision"):
         ExactIndex(precision="int4")  # type: ignore[arg-type]
     with pytest.raises(DataError, match="NaN"):
         exact_search(np.full((1, 4), np.nan, np.float32), np.eye(4, dtype=np.float32), 2)
+
+
+@pytest.mark.parametrize("gemm", ["torch", "numpy"])
+def test_fp32_products_through_either_library(gemm, monkeypatch):
+    """The scan's fp32 products through torch (MKL) or numpy (OpenBLAS): the same exact answer."""
+    import cgrs.index.exact as exact
+
+    monkeypatch.setattr(exact, "fp32_gemm", lambda vendor=None: gemm)
+    queries, gallery = near_ties(n=4000, n_queries=6, seed=8)
+    check(queries, gallery, precision="fp32")
+    check(queries, gallery, precision="fp32", gallery_block=333, query_batch=4)
+    scores, rows = exact_search(queries, gallery, K)  # the dense path of a small gallery
+    np.testing.assert_array_equal(rows, oracle(queries, gallery, K)[1])
+
+
+def test_few_queries_scan_the_fp16_copy():
+    """One or two queries against a gallery's fp16 copy take the matrix-vector path: exact on near-ties,
+    duplicate rows, and zero rows (which it cannot certify: it falls back to fp32, still exact); a
+    gallery too long for fp16 keeps no copy under auto and is refused when fp16 is forced."""
+    queries, gallery = near_ties(n=6000, n_queries=4, seed=9)
+    rng = np.random.default_rng(9)
+    gallery[rng.choice(6000, 30, replace=False)] = gallery[int(oracle(queries[:1], gallery, 1)[1][0, 0])]
+    gal = prepare_gallery(gallery, "fp16")
+    assert gal.scan.dtype == torch.float16
+    for n in range(1, FEW_QUERIES + 1):
+        for precision in ("auto", "fp16"):
+            stats: dict = {}
+            scores, rows = exact_search(queries[:n], gal, K, precision=precision, stats=stats, direct_macs=0)
+            ref_scores, ref_rows = oracle(queries[:n], gallery, K)
+            np.testing.assert_array_equal(rows, ref_rows)
+            np.testing.assert_array_equal(scores, ref_scores)
+            assert stats["precision"] == ("bf16" if precision == "auto" and cpu_features()["native_bf16"] else "fp16")
+            assert stats["fallback_fp32"] == 0
+    zeros = np.concatenate([gallery[:100], np.zeros((9000, gallery.shape[1]), np.float32)])
+    stats = {}
+    scores, rows = exact_search(np.zeros((1, gallery.shape[1]), np.float32), prepare_gallery(zeros, "fp16"), K,
+                                precision="fp16", stats=stats, direct_macs=0)
+    assert rows[0].tolist() == list(range(len(zeros) - 1, len(zeros) - 1 - K, -1)) and stats["fallback_fp32"] == 1
+    long = gallery * 1000
+    assert prepare_gallery(long, "auto").precision == ("bf16" if cpu_features()["native_bf16"] else "fp32")
+    with pytest.raises(DataError, match="fp16"):
+        prepare_gallery(long, "fp16")

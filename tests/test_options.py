@@ -30,7 +30,7 @@ BAD = [
     (ENCODERS, "hf:some/model", {"dtype": "int8"}, ["encoder 'hf'", "dtype", "'float32', 'float16', 'bfloat16'", "'int8'"]),
     (ENCODERS, "geotext:model.pth", {"tokenizr": "bert"}, ["encoder 'geotext'", "unknown option 'tokenizr'", "tokenizer"]),
     (RESCORERS, "geotext-itm:model.pth", {"token_cache": -1}, ["rescorer 'geotext-itm'", "token_cache", "must be >= 0", "-1"]),
-    (INDEXES, "exact", {"precision": "fp16"}, ["index 'exact'", "precision", "'auto', 'bf16', 'fp32'", "'fp16'"]),
+    (INDEXES, "exact", {"precision": "int8"}, ["index 'exact'", "precision", "'auto', 'bf16', 'fp16', 'fp32'", "'int8'"]),
     (INDEXES, "faiss-flat", {"nlist": 4}, ["index 'faiss-flat'", "unknown option 'nlist'"]),
     (INDEXES, "faiss-hnsw", {"m": "many"}, ["index 'faiss-hnsw'", "option m", "expected an integer", "'many'"]),
     (INDEXES, "faiss-ivf", {"nprobe": 0}, ["index 'faiss-ivf'", "nprobe", "must be >= 1", "got 0"]),

@@ -153,3 +153,53 @@ def test_unreadable_image_is_a_recorded_failure(reference):
     captioner = RetrievalCaptioner(tmp_path / "ref", RetrievalSettings(k=2, lines=1), encoder=encoder)
     good, broken = captioner.caption_batch([CaptionJob("k1", "blue", paths["blue"]), CaptionJob("k2", "broken", bad)])
     assert good.ok and broken.error and "broken.png" in broken.error
+
+
+def test_pipeline_captioner_shares_the_forced_precision_stage1_encoder(small_gallery, tmp_path, monkeypatch):
+    """With the stage-1 ``lite`` precision forced (fp32) where ``auto`` would pick another (fp16 image tower,
+    simulated here), the pipeline's retrieval captioner runs the stage-1 encoder itself: the same id (and,
+    in-process, the same instance), so captioning finds every stored embedding and no image is encoded twice.
+    A caption worker (the Ray path) builds an encoder with the same id; a stand-alone captioner is unchanged."""
+    from cgrs.captioners.runner import jobs_for
+    from cgrs.data import read_captions_jsonl
+    from cgrs.encoders import lite
+    from cgrs.executors.ray_executor import CaptionWorker
+    from cgrs.pipeline import Pipeline, PipelineConfig
+
+    monkeypatch.setattr(lite, "native_reduced_precisions", lambda device="cpu", flags=None: {"fp16"})
+    assert lite.resolve_precision("auto", "cpu").image == "fp16"      # `auto` would not give fp32 here
+    images = read_captions_jsonl(small_gallery).images[:4]
+    pipeline = Pipeline(PipelineConfig(cache_dir=tmp_path, device="cpu", encoder_options={"precision": "fp32"}))
+    stage1_id = pipeline.encoder.id
+    assert "+image-" not in stage1_id                                   # fp32: no precision tag
+
+    calls: list[tuple[str, int]] = []
+    encode = lite.LiteEncoder.encode_images
+
+    def counting_encode(self, batch):
+        calls.append((self.id, len(batch)))
+        assert self.id == stage1_id, f"images encoded by {self.id}, not the stage-1 {stage1_id}"
+        return encode(self, batch)
+
+    monkeypatch.setattr(lite.LiteEncoder, "encode_images", counting_encode)
+    try:
+        pipeline.embed_gallery(images)
+        assert sum(n for _, n in calls) == len(images)
+        captioner = pipeline.captioner
+        assert captioner.encoder.id == stage1_id and captioner.encoder is pipeline.encoder   # no second model
+        keys = [image.key for image in images]
+        assert set(pipeline.stored_embeddings(captioner.encoder.id, keys)) == set(keys)     # every lookup hits
+        report = pipeline.caption(images)
+        assert report.captioned == len(images) and report.failed == 0
+        assert sum(n for _, n in calls) == len(images)                  # captioning encoded nothing again
+        assert all(pipeline.captions_for(images))
+        # the Ray worker path: no pipeline, the driver's config; the factory builds the same encoder
+        worker = CaptionWorker(pipeline.config.model_copy(update={"executor": "local", "executor_options": {}}))
+        assert worker.fatal == "" and worker.captioner.encoder.id == stage1_id
+        assert worker.captioner.encoder is not pipeline.encoder
+        # stand-alone: its own lite encoder at precision auto, as before
+        alone = CAPTIONERS.create("retrieval", device="cpu")
+        assert alone.encoder.id != stage1_id and "+image-fp16" in alone.encoder.id
+        assert captioner.caption_batch(jobs_for(images[:1]))[0].ok and sum(n for _, n in calls) == len(images)
+    finally:
+        pipeline.close()

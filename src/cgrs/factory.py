@@ -4,7 +4,8 @@
 text encoder) against the backends' option models without loading a model, so a misspelt
 or ill-typed option stops a command with one line, before any image is read or any store written.
 The pipeline, the executors and the Ray workers build what they need here (a worker builds one model,
-never a whole pipeline).
+never a whole pipeline; a caption worker for ``retrieval`` over a ``lite`` stage 1 builds that encoder,
+the one model caption transfer runs).
 
 Example:
     >>> from cgrs.pipeline.config import PipelineConfig
@@ -16,7 +17,7 @@ Example:
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import TYPE_CHECKING, Any
 
 from .registry import Registry
@@ -30,6 +31,10 @@ if TYPE_CHECKING:  # the pipeline package imports this module
     from .text import SentenceEncoder
 
 PYTHON = "Python"
+
+# Captioner backends that embed images with a dual encoder, and the encoder backend whose model they can
+# take from stage 1 (``build_captioner``): ``retrieval`` runs the reference set's ``lite`` model.
+ENCODER_SHARING = {"retrieval": "lite"}
 
 
 def config_sources(cfg: PipelineConfig) -> dict[str, str]:
@@ -113,10 +118,10 @@ def validate_config(cfg: PipelineConfig) -> None:
         registry.validate(spec, options, source)
 
 
-def _build(cfg: PipelineConfig, field: str) -> Any:
+def _build(cfg: PipelineConfig, field: str, objects: Mapping[str, Any] | None = None) -> Any:
     for registry, name, spec, options, source in _roles(cfg, resolve_prompt=field == "captioner"):
         if name == field:
-            return registry.create(spec, source, **options)
+            return registry.create(spec, source, objects=objects, **options)
     return None
 
 
@@ -140,17 +145,40 @@ def build_index(cfg: PipelineConfig) -> VectorIndex:
     return _build(cfg, "index")
 
 
-def build_captioner(cfg: PipelineConfig, embedding_lookup: EmbeddingLookup | None = None) -> Captioner:
+def shares_stage1_encoder(cfg: PipelineConfig) -> bool:
+    """Whether the captioner of ``cfg`` is offered the stage-1 encoder (``ENCODER_SHARING``: ``retrieval``
+    over a ``lite`` stage 1, whatever its folder or options)."""
+    from .captioners import CAPTIONERS
+    from .encoders import ENCODERS
+
+    wanted = ENCODER_SHARING.get(CAPTIONERS.split(cfg.captioner)[0])
+    return wanted is not None and ENCODERS.split(cfg.encoder)[0] == wanted
+
+
+def build_captioner(cfg: PipelineConfig, embedding_lookup: EmbeddingLookup | None = None,
+                    stage1_encoder: Callable[[], DualEncoder] | None = None) -> Captioner:
     """The captioner (``captioner``, ``captioner_options``, the resolved ``prompt``).
+
+    A captioner that embeds images itself (``retrieval``) over a stage 1 of the same backend (``lite``) is
+    handed the stage-1 encoder, which it uses when it is the same model (the reference set's weights; see
+    ``RetrievalCaptioner``): then the captioner's encoder id is stage 1's, whatever ``encoder_options``
+    force (``precision``, ``device``), so the stage-1 embeddings in the store are found instead of
+    the gallery being encoded a second time, and no second model loads.
 
     Args:
         cfg: the pipeline configuration.
         embedding_lookup: the stored image embeddings a captioner working from a dual encoder's
             embeddings may reuse (``Captioner.use_embedding_lookup``); None in a worker.
+        stage1_encoder: returns the stage-1 encoder already built (or to build) in this process (the
+            pipeline's); called only when the captioner is offered it. None (a worker): built here from
+            ``cfg`` (``build_encoder``), so a worker's captioner has the driver's encoder settings.
     Returns:
         the captioner (models load on its first batch where the backend allows).
     """
-    captioner = _build(cfg, "captioner")
+    objects = None
+    if shares_stage1_encoder(cfg):
+        objects = {"stage1_encoder": stage1_encoder() if stage1_encoder is not None else build_encoder(cfg)}
+    captioner = _build(cfg, "captioner", objects)
     if embedding_lookup is not None:
         captioner.use_embedding_lookup(embedding_lookup)
     return captioner
@@ -175,5 +203,6 @@ def open_embedding_store(cfg: PipelineConfig, encoder_id: str) -> EmbeddingStore
     return EmbeddingStore(cfg.embedding_dir, encoder_id)
 
 
-__all__ = ["build_captioner", "build_encoder", "build_index", "build_rescorer", "build_text_encoder", "config_sources",
-           "open_caption_store", "open_embedding_store", "option_sources", "validate_config"]
+__all__ = ["ENCODER_SHARING", "build_captioner", "build_encoder", "build_index", "build_rescorer", "build_text_encoder",
+           "config_sources", "open_caption_store", "open_embedding_store", "option_sources", "shares_stage1_encoder",
+           "validate_config"]

@@ -268,8 +268,13 @@ class Registry(Generic[T]):
         model = validate_options(backend.options, values, owner, source)
         return model.model_dump(exclude_unset=True)
 
-    def create(self, spec: str, source: Source = None, **options: Any) -> T:
+    def create(self, spec: str, source: Source = None, *, objects: Mapping[str, Any] | None = None,
+               **options: Any) -> T:
         """Validate (see ``validate``), then build the backend that ``spec`` names.
+
+        ``objects``: components already built that the factory takes as keywords besides its options (the
+        pipeline's stage-1 encoder for ``retrieval``, see ``cgrs.factory.build_captioner``); passed as they
+        are, never validated, and not options: no config file or flag can set them.
 
         Example:
             >>> from cgrs.index import INDEXES
@@ -278,7 +283,7 @@ class Registry(Generic[T]):
         """
         backend = self.backend(spec, source)
         _, arg = self.split(spec)
-        kwargs = self.validate(spec, options, source)
+        kwargs = {**self.validate(spec, options, source), **(objects or {})}
         return backend.factory(arg, **kwargs) if arg is not None else backend.factory(**kwargs)
 
 

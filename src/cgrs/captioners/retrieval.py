@@ -15,7 +15,10 @@ on the reference split (``cgrs calibrate``) holds a fold out this way, so no hel
 captions of another held-out image. The exclusion is named in the captioner id (``-excl<n>-<hash>``),
 so those captions never mix with normal ones in the caption store.
 
-Inside a pipeline whose stage-1 encoder is the same ``lite`` model (the default), the gallery
+Inside a pipeline whose stage-1 encoder is the same ``lite`` model (the default), the captioner runs
+the stage-1 encoder itself (``stage1_encoder``, handed over by ``cgrs.factory.build_captioner``: the
+same instance in the pipeline's process, one built from the same options in a Ray worker), so its
+encoder id is stage 1's whatever precision or device ``encoder_options`` force, and the gallery
 embeddings already in the embedding store are reused: the images are not decoded or encoded again.
 
 The output is ``lines`` captions joined by ``"\\n"``, best first. The prompt is not used (the
@@ -265,11 +268,18 @@ class RetrievalCaptioner(Captioner):
     batch_size = 32
 
     def __init__(self, reference: str | Path | None = None, settings: RetrievalSettings | None = None,
-                 encoder=None, device: str | None = None, exclude: Sequence[str] | None = None) -> None:
+                 encoder=None, device: str | None = None, exclude: Sequence[str] | None = None,
+                 stage1_encoder=None) -> None:
+        """``encoder``: the lite encoder to use (its weights must be the reference set's). Else
+        ``stage1_encoder`` (a pipeline's stage-1 encoder) when it is the reference set's model (same
+        weights hash) on ``device`` (None: any), else a ``LiteEncoder`` of the reference's folder at
+        precision ``auto`` on ``device``."""
         from ..encoders.lite import DEFAULT_LITE_DIR, LiteEncoder
 
         self.reference = ReferenceSet.load(reference or DEFAULT_REFERENCE_DIR)
         self.settings = settings or RetrievalSettings(**self.reference.meta.get("settings", {}))
+        if encoder is None and stage1_encoder is not None and self.can_use(stage1_encoder, device):
+            encoder = stage1_encoder
         if encoder is None:
             # the folder recorded at build time, or the shipped model (a trained pair copied into the
             # package keeps a stale folder: the weights hash below decides whether it is the same model)
@@ -291,6 +301,12 @@ class RetrievalCaptioner(Captioner):
         if self.exclude:
             self.id += f"-excl{len(self.exclude)}-{exclusion_digest(self.exclude)}"
         self._lookup: EmbeddingLookup | None = None
+
+    def can_use(self, encoder, device: str | None = None) -> bool:
+        """Whether ``encoder`` embeds in this reference set's space (its weights hash is the one the set
+        was built with; the precision may differ) on ``device`` (None: any device)."""
+        same_weights = _weights_hash(getattr(encoder, "id", "")) == _weights_hash(self.reference.meta.get("encoder", ""))
+        return same_weights and (device is None or str(getattr(encoder, "device", "")) == str(device))
 
     def use_embedding_lookup(self, lookup: EmbeddingLookup) -> None:
         """Images the pipeline already embedded with this captioner's encoder are not encoded again."""
@@ -339,8 +355,9 @@ class RetrievalOptions(RetrievalSettings):
                                   "(nearest neighbours + consensus; not a VLM); retrieval:<reference folder>",
                      options=RetrievalOptions, argument="reference folder")
 def retrieval_captioner(reference: str | None = None, device: str | None = None, exclude: Sequence[str] | None = None,
-                        prompt: str | None = None, **settings) -> RetrievalCaptioner:
+                        prompt: str | None = None, stage1_encoder=None, **settings) -> RetrievalCaptioner:
     """Caption transfer from a reference set (nearest neighbours + consensus); not a VLM. ``exclude``:
-    content hashes of reference images never used (a held-out fold)."""
+    content hashes of reference images never used (a held-out fold). ``stage1_encoder`` is not an option:
+    the factory hands over the pipeline's ``lite`` encoder (``cgrs.factory.build_captioner``)."""
     return RetrievalCaptioner(reference or None, RetrievalSettings(**settings) if settings else None, device=device,
-                              exclude=exclude)
+                              exclude=exclude, stage1_encoder=stage1_encoder)

@@ -168,6 +168,8 @@ class CaptionWorker:
             _worker_setup(imports, threads)
             from ..factory import build_captioner
 
+            # ``retrieval`` over a ``lite`` stage 1: the factory builds that encoder from the driver's
+            # config, so the worker's captioner embeds with the driver's settings (precision, device)
             self.captioner = build_captioner(config)
         except Exception as exc:  # reported through the results: Ray would only say "actor died"
             self.fatal = _error_text(exc)

@@ -1,10 +1,13 @@
-"""Exact cosine search: a fast scan in bf16 (or fp32), certified by an error bound, re-scored exactly.
+"""Exact cosine search: a fast scan in bf16, fp16 or fp32, certified by an error bound, re-scored exactly.
 
 How a search runs (``exact_search``):
 
-1. **Scan.** Query batches are multiplied with gallery blocks in the *scan precision*: bf16 through
-   torch's oneDNN matmul (AMX / AVX-512-BF16 tiles) where the CPU has native bf16, else fp32 (MKL).
-   The gallery is kept once in bf16 beside the fp32 rows (``prepare_gallery``); a memory-mapped
+1. **Scan.** Query batches are multiplied with gallery blocks in the *scan precision*
+   (``resolve_precision``): bf16 through torch's oneDNN matmul (AMX / AVX-512-BF16 tiles) where the CPU
+   has native bf16; elsewhere fp32 for a batch (compute-bound; through numpy's OpenBLAS on non-Intel
+   CPUs, where torch's MKL runs at half speed: ``fp32_gemm``) and, for one or two queries
+   (memory-bound), matrix-vector products over an fp16 copy (half the bytes; ``_few_exact``).
+   The gallery is kept once in bf16 (or fp16) beside the fp32 rows (``prepare_gallery``); a memory-mapped
    gallery stays memory-mapped and is read block by block, never gathered into one array. A single
    bf16 query is scanned as a block-diagonal matrix product (``DIAG_ROWS`` copies of it against the
    block viewed as rows of ``DIAG_ROWS`` gallery rows), not a matrix-vector one, which oneDNN runs
@@ -30,14 +33,18 @@ How a search runs (``exact_search``):
    whose bound (about d u32 instead of u) is far tighter; if even that cannot narrow it, it is
    scanned alone with no cap. ``stats`` reports how many queries fell back.
 
-Error bound (u = 2^-8, the unit roundoff of bf16 (8 significant bits, round to nearest even);
-u32 = 2^-24; x^ = bf16(x); dq = q^ - q, dg = g^ - g, both exact in fp32 by Sterbenz's lemma):
+Error bound (u = 2^-8, the unit roundoff of bf16 (8 significant bits, round to nearest even), or
+2^-11 for fp16; u32 = 2^-24; x^ = bf16(x); dq = q^ - q, dg = g^ - g, both exact in fp32 by Sterbenz's
+lemma; fp16's subnormals are exact in fp32 too, so the measured norms below cover them):
 
 * input rounding: ``q^.g^ - q.g = q.dg + dq.g^``, so by Cauchy-Schwarz
   ``|q^.g^ - q.g| <= |q| |dg| + |dq| |g^|`` (the norms are measured, not assumed: |dg| ~ 0.4 u |g|);
-* accumulation: oneDNN multiplies bf16 pairs exactly in fp32 and sums in fp32, so the computed sum
+* accumulation: oneDNN multiplies bf16 pairs exactly in fp32 and sums in fp32 (torch's fp16
+  matrix-vector product likewise, with reduced-precision fp16 sums switched off), so the computed sum
   ``p`` has ``|p - q^.g^| <= gamma_d |q^| |g^|`` with ``gamma_d = d u32 / (1 - d u32)`` (any order);
-* output rounding: the product is stored in bf16, ``a = bf16(p)``, so ``|a - p| <= u/(1-u) |a|``;
+* output rounding: the product is stored in bf16, ``a = bf16(p)``, so ``|a - p| <= u/(1-u) |a|``
+  (fp16 adds 2^-24 absolute for outputs below its normal range; rows longer than 2^8 keep no fp16
+  copy, so nothing overflows);
 * final rounding: scores are compared as float32, and ``fl32(x) >= fl32(y)`` only implies
   ``x >= y - 2 u32 |y|``: the window widens by ``2 u32 |q| max|g|``.
 
@@ -66,8 +73,8 @@ from ..errors import DataError
 from ..registry import Options
 from .base import INDEXES, VectorIndex
 
-Precision = Literal["auto", "bf16", "fp32"]
-PRECISIONS = ("auto", "bf16", "fp32")
+Precision = Literal["auto", "bf16", "fp16", "fp32"]
+PRECISIONS = ("auto", "bf16", "fp16", "fp32")
 
 # A (query batch x gallery block) score tile of a few MB stays in the L2/L3 cache while its group
 # maxima are taken; bigger blocks only spill to memory.
@@ -78,6 +85,11 @@ GROUP = 32
 # The first block of a bf16 scan is this many blocks wide: the bound it sets early decides how many
 # groups the later blocks keep (about k (1 + ln(n / first block)) per query).
 FIRST_BLOCK_SCALE = 4
+# Up to this many queries, a CPU without native bf16 scans the fp16 copy (matrix-vector products, bound by
+# memory bandwidth: half the bytes of fp32); more queries are a compute-bound fp32 matrix product.
+FEW_QUERIES = 2
+# The fp16 copy is kept only for galleries whose rows are at most this long (fp16 overflows at 65504).
+FP16_MAX_NORM = 2.0 ** 8
 # A single bf16 query is scanned as DIAG_ROWS block-diagonal copies (a matrix product, not a matrix-vector one).
 DIAG_ROWS = 8
 # Super-groups per k of the running lower bound on t_k (the k-th best of their maxima); more = a
@@ -90,6 +102,9 @@ SMALL_MACS = 1 << 20
 # A gallery of at most this many rows is scored whole in fp32 (one matrix product), and only the
 # candidates the fp32 error bound cannot rule out are re-scored: the scan's grouping costs more there.
 DENSE_ROWS = 8192
+# Bytes of gathered fp32 rows re-scored per chunk: they stay in the cache while they are summed (2 MB:
+# 10.8 ms for 30,000 pairs at d = 256, vs 15.7 ms in chunks of 64 MB; EPYC Zen 3).
+RESCORE_BYTES = 2 << 20
 # Below this many multiply-adds a search runs on one thread: waking a thread pool costs more than the
 # work (and far more when other jobs preempt the pool's threads, as on a shared machine).
 SINGLE_THREAD_MACS = 1 << 24
@@ -97,10 +112,12 @@ SINGLE_THREAD_MACS = 1 << 24
 # up to this many bytes of fp32 gallery per block (the resident bound of a memory-mapped search).
 MAX_BLOCK_BYTES = 64 << 20
 
-_U = {"bf16": 2.0 ** -8, "fp32": 0.0}  # unit roundoff of the scan's input and output rounding
+_U = {"bf16": 2.0 ** -8, "fp16": 2.0 ** -11, "fp32": 0.0}  # unit roundoff of the scan's input and output rounding
+# absolute error of storing one output below the normal range (bf16: fp32's range, far below any score)
+_TINY = {"bf16": 2.0 ** -100, "fp16": 2.0 ** -24, "fp32": 2.0 ** -100}
 _U32 = 2.0 ** -24
 _SAFETY = 1 + 2.0 ** -10
-_SCAN_DTYPE = {"bf16": torch.bfloat16, "fp32": torch.float32}
+_SCAN_DTYPE = {"bf16": torch.bfloat16, "fp16": torch.float16, "fp32": torch.float32}
 
 
 def topk_rows(scores: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -121,21 +138,48 @@ def cpu_features() -> dict:
             if line.startswith("flags"):
                 flags = set(line.split(":", 1)[1].split())
                 break
-    wanted = ("avx512f", "avx512_bf16", "amx_bf16", "amx_tile", "amx_int8", "avx512_fp16")
+    vendor = ""
+    with contextlib.suppress(OSError):
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("vendor_id"):
+                vendor = line.split(":", 1)[1].strip()
+                break
+    wanted = ("avx2", "f16c", "avx512f", "avx512_bf16", "amx_bf16", "amx_tile", "amx_int8", "avx512_fp16")
     present = sorted(f for f in wanted if f in flags)
     native = bool({"amx_bf16", "avx512_bf16"} & flags) and torch.backends.mkldnn.is_available()
-    return {"capability": torch.backends.cpu.get_cpu_capability(), "flags": present, "native_bf16": native}
+    return {"vendor": vendor, "capability": torch.backends.cpu.get_cpu_capability(), "flags": present,
+            "native_bf16": native, "fp32_gemm": fp32_gemm(vendor)}
 
 
-def resolve_precision(precision: str) -> str:
-    """``auto`` -> ``bf16`` where the CPU has native bf16, else ``fp32``; ``bf16`` / ``fp32`` as given.
+def fp32_gemm(vendor: str | None = None) -> str:
+    """Which library multiplies fp32 matrices for the scan: ``torch`` (MKL) on Intel CPUs, ``numpy``
+    (its OpenBLAS) elsewhere, because MKL runs generic AVX2 code on AMD CPUs at half OpenBLAS's speed
+    (EPYC Zen 3, 1,000 x 256 x 51,355: 344 ms vs 162 ms, bench/results/search.md)."""
+    if vendor is None:
+        vendor = cpu_features()["vendor"]
+    return "torch" if vendor in ("GenuineIntel", "") else "numpy"
+
+
+def copy_precision() -> str:
+    """The precision of the reduced copy an ``auto`` gallery keeps: ``bf16`` where the CPU has native bf16
+    (it scans every batch), else ``fp16`` (exactly converted by F16C; it scans only few-query batches)."""
+    return "bf16" if cpu_features()["native_bf16"] else "fp16"
+
+
+def resolve_precision(precision: str, n_queries: int | None = None) -> str:
+    """The scan precision: ``auto`` -> ``bf16`` where the CPU has native bf16; elsewhere ``fp16`` for a
+    batch of at most ``FEW_QUERIES`` queries (``n_queries``; memory-bound, half the bytes of fp32) and
+    ``fp32`` for more (compute-bound: emulated bf16/fp16 products run 5-10x slower than fp32 there).
+    ``bf16`` / ``fp16`` / ``fp32`` as given.
 
     Example: ``resolve_precision("fp32") == "fp32"``."""
     if precision not in PRECISIONS:
         raise DataError(f"exact index: precision {precision!r} is not one of {', '.join(PRECISIONS)}; "
                         "pick one (auto uses bf16 where the CPU has native bf16)")
     if precision == "auto":
-        return "bf16" if cpu_features()["native_bf16"] else "fp32"
+        if cpu_features()["native_bf16"]:
+            return "bf16"
+        return "fp16" if n_queries is not None and n_queries <= FEW_QUERIES else "fp32"
     return precision
 
 
@@ -185,16 +229,17 @@ def _threads(n: int | None):
 
 @contextlib.contextmanager
 def _fp32_matmul():
-    """fp32 products in full fp32 (the bound assumes it), even where a caller allowed tf32/bf16."""
+    """fp32 products in full fp32 and fp16 products summed in fp32 (the bound assumes both), even where a
+    caller allowed tf32/bf16 or reduced-precision fp16 sums."""
     old = torch.get_float32_matmul_precision()
-    if old == "highest":
-        yield
-        return
+    old16 = torch._C._get_cpu_allow_fp16_reduced_precision_reduction()
     torch.set_float32_matmul_precision("highest")
+    torch._C._set_cpu_allow_fp16_reduced_precision_reduction(False)
     try:
         yield
     finally:
         torch.set_float32_matmul_precision(old)
+        torch._C._set_cpu_allow_fp16_reduced_precision_reduction(old16)
 
 
 @dataclass
@@ -242,8 +287,10 @@ class PreparedGallery:
 def prepare_gallery(gallery: np.ndarray | Sequence[np.ndarray] | PreparedGallery, precision: str = "auto",
                     keep_scan: bool = True, release: bool | None = None,
                     block_values: int = 1 << 18) -> PreparedGallery:
-    """Measure the gallery's norms for the error bound and (``keep_scan``) keep a bf16 copy of it.
+    """Measure the gallery's norms for the error bound and (``keep_scan``) keep a reduced copy of it.
 
+    ``precision``: the copy's, ``bf16`` | ``fp16`` | ``fp32`` (no copy) | ``auto`` (``copy_precision``:
+    bf16 where the CPU has native bf16, else fp16; fp32 when a row is too long for fp16).
     ``gallery``: one (n, d) matrix or a list of shards (memory maps stay memory-mapped: they are read
     in blocks of ``block_values`` values, their pages released after each unless ``release`` is False).
     Returns a ``PreparedGallery``; one already prepared is returned as is.
@@ -251,7 +298,8 @@ def prepare_gallery(gallery: np.ndarray | Sequence[np.ndarray] | PreparedGallery
     """
     if isinstance(gallery, PreparedGallery):
         return gallery
-    precision = resolve_precision(precision)
+    requested = precision
+    precision = copy_precision() if precision == "auto" else resolve_precision(precision)
     shards = [gallery] if isinstance(gallery, np.ndarray) else list(gallery)
     dims = {s.shape[1] for s in shards if s.ndim == 2 and len(s)}
     if len(dims) > 1:
@@ -260,7 +308,8 @@ def prepare_gallery(gallery: np.ndarray | Sequence[np.ndarray] | PreparedGallery
     lengths = [len(s) for s in shards]
     total = int(sum(lengths))
     offsets = np.cumsum([0] + lengths[:-1]).astype(np.int64)
-    scan = torch.empty((total, dim), dtype=torch.bfloat16) if precision == "bf16" and keep_scan else None
+    reduced = precision in ("bf16", "fp16")
+    scan = torch.empty((total, dim), dtype=_SCAN_DTYPE[precision]) if reduced and keep_scan else None
     max_norm = max_scan = max_delta = 0.0
     block = max(1, block_values // max(1, dim))
     with torch.inference_mode():
@@ -275,8 +324,13 @@ def prepare_gallery(gallery: np.ndarray | Sequence[np.ndarray] | PreparedGallery
                     bad = int(offset + start + torch.nonzero(~torch.isfinite(norms))[0, 0])
                     raise DataError(f"gallery row {bad} has a NaN or infinite value: re-embed that image")
                 max_norm = max(max_norm, float(norms.max()))
-                if precision == "bf16":
-                    gb = g.bfloat16()
+                if precision == "fp16" and max_norm > FP16_MAX_NORM:
+                    if requested == "fp16":
+                        raise DataError(f"exact index: precision 'fp16' needs gallery rows no longer than "
+                                        f"{FP16_MAX_NORM:g}, got {max_norm:.4g}: normalise them or use fp32")
+                    return prepare_gallery(shards, "fp32", keep_scan, release, block_values)
+                if reduced:
+                    gb = g.to(_SCAN_DTYPE[precision])
                     gf = gb.float()
                     max_scan = max(max_scan, float(torch.linalg.vector_norm(gf, dim=1).max()))
                     max_delta = max(max_delta, float(torch.linalg.vector_norm(gf - g, dim=1).max()))
@@ -286,7 +340,7 @@ def prepare_gallery(gallery: np.ndarray | Sequence[np.ndarray] | PreparedGallery
                 del g
                 if release is None or release:
                     release_pages(rows)
-    if precision == "fp32":
+    if not reduced:
         max_scan = max_norm
     return PreparedGallery(shards, offsets, total, dim, precision, scan, max_norm, max_scan, max_delta)
 
@@ -297,12 +351,12 @@ def _bound(q64: torch.Tensor, qscan: torch.Tensor, gal: PreparedGallery, precisi
     gamma = d * _U32 / (1 - d * _U32)
     qn = torch.linalg.vector_norm(q64, dim=1)
     u = _U[precision]
-    if precision == "bf16":
+    if precision != "fp32":
         dq = torch.linalg.vector_norm(qscan.double() - q64, dim=1)
         a = qn * gal.max_delta + dq * gal.max_scan_norm + (gamma + 2 * _U32) * (1 + u) * qn * gal.max_scan_norm
     else:
         a = (gamma + 2 * _U32) * qn * gal.max_norm
-    return a * _SAFETY + 2.0 ** -100, u / (1 - u) * _SAFETY
+    return a * _SAFETY + _TINY[precision], u / (1 - u) * _SAFETY
 
 
 def _threshold(t: torch.Tensor, a: torch.Tensor, b: float) -> torch.Tensor:
@@ -318,7 +372,15 @@ def _threshold(t: torch.Tensor, a: torch.Tensor, b: float) -> torch.Tensor:
     return torch.where(thr32.double() > thr, torch.nextafter(thr32, torch.tensor(-math.inf)), thr32)
 
 
-_INT_VIEW = {torch.bfloat16: torch.int16, torch.float32: torch.int32}
+def _product(queries: torch.Tensor, tile: torch.Tensor, out: torch.Tensor) -> None:
+    """``out = queries @ tile.T``; fp32 through numpy's BLAS where ``fp32_gemm`` says it is the faster."""
+    if out.dtype == torch.float32 and fp32_gemm() == "numpy":
+        np.matmul(queries.numpy(), tile.numpy().T, out=out.numpy())
+    else:
+        torch.matmul(queries, tile.T, out=out)
+
+
+_INT_VIEW = {torch.bfloat16: torch.int16, torch.float16: torch.int16, torch.float32: torch.int32}
 
 
 def _group_maxima(scores: torch.Tensor, grid: torch.Tensor, lane: int) -> torch.Tensor:
@@ -368,7 +430,7 @@ def _scan(queries: np.ndarray, gal: PreparedGallery, k: int, precision: str, max
     q64 = q32.double()
     qscan = q32.to(dtype)
     bound_a, bound_b = _bound(q64, qscan, gal, precision)
-    use_scan = precision == "bf16" and gal.scan is not None
+    use_scan = gal.scan is not None and gal.scan.dtype == dtype
     first = gallery_block * FIRST_BLOCK_SCALE if use_scan else None
     segments = _segments(gal, gallery_block, use_scan, first)
     rows_max = min(n_q, query_batch)
@@ -408,8 +470,11 @@ def _scan(queries: np.ndarray, gal: PreparedGallery, k: int, precision: str, max
                 part = diag_out[:width].view(DIAG_ROWS, width // DIAG_ROWS)
                 torch.matmul(diag, tile.reshape(width // DIAG_ROWS, DIAG_ROWS * dim).T, out=part)
                 scores.view(width // DIAG_ROWS, DIAG_ROWS).copy_(part.T)
+            elif dtype == torch.float16 and rq <= FEW_QUERIES:
+                for i in range(rq):  # matrix-vector products: the fp16 block is read at memory speed
+                    torch.mv(tile, qb[i], out=scores[i])
             else:
-                torch.matmul(qb, tile.T, out=scores)
+                _product(qb, tile, scores)
             lane = GROUP if width % GROUP == 0 else 1
             groups = width // lane
             grid = scores.view(rq, lane, groups)
@@ -502,7 +567,7 @@ def _rescore(queries: np.ndarray, gal: PreparedGallery, cq: np.ndarray, rows: np
     scores = np.empty(len(rows), dtype=np.float32)
     order = np.argsort(rows, kind="stable")  # gallery order: neighbouring rows share pages and cache lines
     rows, cq = rows[order], cq[order]
-    step = 1 << 16
+    step = max(1, RESCORE_BYTES // (4 * max(1, gal.dim)))
     for s in range(0, len(rows), step):
         v = gal.rows(rows[s:s + step], release)
         part = np.einsum("ij,ij->i", v, queries[cq[s:s + step]], dtype=np.float64, casting="safe")
@@ -543,7 +608,8 @@ def _dense_exact(queries: np.ndarray, gal: PreparedGallery, k: int) -> tuple[np.
     d = max(1, gal.dim)
     gamma = d * _U32 / (1 - d * _U32)
     with torch.inference_mode(), _fp32_matmul():
-        scores = q @ _as_tensor(gallery).T
+        scores = torch.empty((len(q), len(gallery)))
+        _product(q, _as_tensor(gallery), scores)
         kth = torch.topk(scores, k, dim=1, sorted=False).values.min(dim=1).values
         # |fl(q.g) - q.g| <= gamma_d |q| |g| for each pair (fp32 sums), so a row whose fp32 score is below
         # the k-th fp32 score by more than twice that cannot be in the exact top k
@@ -553,9 +619,39 @@ def _dense_exact(queries: np.ndarray, gal: PreparedGallery, k: int) -> tuple[np.
         if width > max(4 * k, 64):
             return None
         rows = torch.topk(scores, width, dim=1, sorted=False).indices.numpy()
-    exact = np.einsum("qmd,qd->qm", gallery[rows], queries, dtype=np.float64, casting="safe").astype(np.float32)
+    exact = np.empty(rows.shape, dtype=np.float32)
+    step = max(1, RESCORE_BYTES // (4 * d * max(1, width)))
+    for s in range(0, len(rows), step):  # chunks whose gathered rows stay in the cache
+        exact[s:s + step] = np.einsum("qmd,qd->qm", gallery[rows[s:s + step]], queries[s:s + step],
+                                      dtype=np.float64, casting="safe")
     order = np.lexsort((-rows, -exact), axis=1)[:, :k] if width > 1 else np.zeros((len(rows), k), np.int64)
     return np.take_along_axis(exact, order, axis=1), np.take_along_axis(rows, order, axis=1).astype(np.int64)
+
+
+def _few_exact(queries: np.ndarray, gal: PreparedGallery, k: int, precision: str,
+               max_groups: int | None) -> tuple[np.ndarray, np.ndarray] | None:
+    """At most ``FEW_QUERIES`` queries against the fp16 copy (or a bf16 one, on a CPU without native bf16):
+    one matrix-vector product per query over the whole copy (memory-bound: half the bytes of fp32), the k-th best scan score straight from a
+    top-k of that one row (no grouping: it costs more than it saves for one row), the certified
+    candidates re-scored exactly and ordered as everywhere. None when a query keeps more candidates
+    than ``max_groups`` groups would hold (bulk near-ties): then the caller scans in fp32."""
+    dtype = _SCAN_DTYPE[precision]
+    q32 = _as_tensor(queries)
+    qscan = q32.to(dtype)
+    bound_a, bound_b = _bound(q32.double(), qscan, gal, precision)
+    scores = torch.empty((len(queries), gal.total), dtype=dtype)
+    for i in range(len(queries)):
+        torch.mv(gal.scan, qscan[i], out=scores[i])
+    thr = _threshold(torch.topk(scores, k, dim=1, sorted=False).values.float().min(1).values, bound_a, bound_b)
+    cq, rows = (scores >= thr[:, None]).nonzero(as_tuple=True)  # compared as float32
+    cq, rows = cq.numpy(), rows.numpy()
+    if max_groups is not None and np.bincount(cq, minlength=len(queries)).max() > max_groups * GROUP:
+        return None
+    exact = _rescore(queries, gal, cq, rows)
+    done, pick = _select(cq, rows, exact, len(queries), k)
+    if len(done) < len(queries):
+        return None
+    return exact[pick], rows[pick]
 
 
 def exact_search(queries: np.ndarray, gallery: np.ndarray | Sequence[np.ndarray] | PreparedGallery, k: int,
@@ -568,8 +664,8 @@ def exact_search(queries: np.ndarray, gallery: np.ndarray | Sequence[np.ndarray]
 
     Args: ``k`` (clipped to the gallery size); ``query_batch`` / ``gallery_block``: tile sizes;
     ``release`` (default: on) returns the pages of memory-mapped blocks after use; ``precision``:
-    ``auto`` | ``bf16`` | ``fp32`` scan; ``max_candidates``: groups of ``GROUP`` rows a query may keep
-    in the bf16 scan before it falls back to fp32; ``stats``: a dict that receives how many queries
+    ``auto`` | ``bf16`` | ``fp16`` | ``fp32`` scan (``resolve_precision``); ``max_candidates``: groups
+    of ``GROUP`` rows a query may keep in a reduced-precision scan before it falls back to fp32; ``stats``: a dict that receives how many queries
     fell back (``fallback_fp32``, ``fallback_alone``) and the precision used; ``direct_macs``: problems
     of at most this many multiply-adds (default ``SMALL_MACS``) skip the scan and score every pair
     exactly (0: always scan).
@@ -596,14 +692,26 @@ def exact_search(queries: np.ndarray, gallery: np.ndarray | Sequence[np.ndarray]
         return np.empty((len(queries), k), dtype=np.float32), np.empty((len(queries), k), dtype=np.int64)
     if not np.isfinite(queries).all():
         raise DataError("a query vector has a NaN or infinite value: check the encoder's input")
-    precision = gallery.precision if prepared and precision == "auto" else resolve_precision(precision)
+    if precision == "auto":
+        precision = resolve_precision("auto", len(queries))
+        if precision == "fp16":  # few queries, memory-bound: a kept copy (fp16, or bf16) halves the bytes,
+            # converting fp32 blocks on the fly would read them anyway
+            precision = gallery.precision if prepared and gallery.scan is not None else "fp32"
+    else:
+        precision = resolve_precision(precision)
     gal = gallery if prepared and (gallery.precision == precision or precision == "fp32") else \
         prepare_gallery(shards, precision, keep_scan=False, release=release)
+    if precision == "fp16" and gal.max_scan_norm * float(np.linalg.norm(queries, axis=1).max()) > 2.0 ** 15:
+        precision, gal = "fp32", gallery if prepared else prepare_gallery(shards, "fp32", keep_scan=False,
+                                                                          release=release)  # fp16 would overflow
     # A small batch (one query) scans longer blocks: the same score-tile size in far fewer calls.
     dim = queries.shape[1]
     wide = query_batch * gallery_block // max(1, min(len(queries), query_batch))
     gallery_block = max(gallery_block, min(wide, MAX_BLOCK_BYTES // (4 * max(1, dim))))
-    small = len(queries) * total * max(1, dim) < SINGLE_THREAD_MACS
+    # numpy's BLAS threads and torch's OpenMP threads each spin after their work, stealing the other's
+    # cores: beside a numpy product torch runs on one thread (measured: 181 ms vs 342 ms a 51k scan)
+    small = len(queries) * total * max(1, dim) < SINGLE_THREAD_MACS or \
+        (precision == "fp32" and fp32_gemm() == "numpy")
     info = {"precision": precision, "fallback_fp32": 0, "fallback_alone": 0}
     if len(queries) * total * max(1, dim) <= (SMALL_MACS if direct_macs is None else direct_macs):
         if stats is not None:
@@ -616,9 +724,20 @@ def exact_search(queries: np.ndarray, gallery: np.ndarray | Sequence[np.ndarray]
             if stats is not None:
                 stats.update(info, precision="fp32 (dense, exact re-score)")
             return found
+    if precision in ("fp16", "bf16") and len(queries) <= FEW_QUERIES and gal.scan is not None \
+            and gal.scan.dtype == _SCAN_DTYPE[precision] and not (precision == "bf16" and cpu_features()["native_bf16"]):
+        # a memory-bound product: two threads read faster than one even at 13M multiply-adds
+        with torch.inference_mode(), _threads(1 if total * max(1, dim) < SMALL_MACS else None), _fp32_matmul():
+            found = _few_exact(queries, gal, k, precision, max_groups)
+        if found is not None:
+            if stats is not None:
+                stats.update(info)
+            return found
+        info["fallback_fp32"] = len(queries)
+        precision = "fp32"
     with torch.inference_mode(), _threads(1 if small else None), _fp32_matmul():
         scores, rows, failed = _scan(queries, gal, k, precision, max_groups, query_batch, gallery_block, release)
-        if precision == "bf16" and failed.any():
+        if precision != "fp32" and failed.any():
             info["fallback_fp32"] = int(failed.sum())
             redo = np.nonzero(failed)[0]
             s, r, f = _scan(queries[redo], gal, k, "fp32", max_groups, query_batch, gallery_block, release)
@@ -646,6 +765,13 @@ def working_memory_bytes(n_queries: int, k: int, n_blocks: int, query_batch: int
     qb = min(n_queries, query_batch or DEFAULT_QUERY_BATCH)
     block = gallery_block or DEFAULT_GALLERY_BLOCK
     return 4 * qb * block * FIRST_BLOCK_SCALE + qb * DEFAULT_MAX_CANDIDATES * (4 * GROUP + 32)
+
+
+def _describe_scan(precision: str, copy: str, n_queries: int) -> str:
+    if precision != "auto":
+        return precision
+    scan = resolve_precision("auto", n_queries)
+    return scan if scan in ("bf16", "fp32") or scan == copy else "fp32"
 
 
 class ExactOptions(Options):
@@ -676,7 +802,8 @@ class ExactIndex(VectorIndex):
         self.query_batch = query_batch
         self.gallery_block = gallery_block
         self.release_pages = release_pages
-        self.precision = resolve_precision(precision)
+        resolve_precision(precision)  # a wrong name fails here, before any vector is read
+        self.precision = precision
         self.requested_precision = precision
         self._gallery: PreparedGallery | None = None
         self.last_stats: dict = {}
@@ -695,5 +822,9 @@ class ExactIndex(VectorIndex):
                             self.precision, stats=self.last_stats)
 
     def describe(self) -> dict:
+        copy = self._gallery.precision if self._gallery is not None else \
+            (copy_precision() if self.precision == "auto" else self.precision)
         return {"name": self.name, "size": self.size, "query_batch": self.query_batch or DEFAULT_QUERY_BATCH,
-                "gallery_block": self.gallery_block or DEFAULT_GALLERY_BLOCK, "precision": self.precision}
+                "gallery_block": self.gallery_block or DEFAULT_GALLERY_BLOCK, "precision": self.precision,
+                "copy": copy, "scan": {"1 query": _describe_scan(self.precision, copy, 1),
+                                       "batch": _describe_scan(self.precision, copy, DEFAULT_QUERY_BATCH)}}

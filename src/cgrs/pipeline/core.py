@@ -106,7 +106,10 @@ class Pipeline:
 
     @cached_property
     def captioner(self) -> Captioner:
-        return build_captioner(self.config, embedding_lookup=self.stored_embeddings)
+        # a captioner that embeds images (``retrieval`` over ``lite``) runs this pipeline's encoder: the
+        # same id as the stored gallery embeddings it looks up, and no second model load
+        return build_captioner(self.config, embedding_lookup=self.stored_embeddings,
+                               stage1_encoder=lambda: self.encoder)
 
     def stored_embeddings(self, encoder_id: str, keys: Sequence[str]) -> dict[str, np.ndarray]:
         """The embeddings by ``encoder_id`` already in this pipeline's store, by content hash (none when
