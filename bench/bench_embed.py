@@ -119,7 +119,7 @@ def main() -> None:
         return statistics.median(tb / ta for ta, tb in zip(timing["times"][name], timing["times"][base]))
 
     views = len(encoders["fp32"].config.views)
-    lines = ["# Embedding speed of the lite encoder by precision (bench/bench_embed.py)", "",
+    lines = [f"## Embedding speed of the lite encoder by precision (bench/bench_embed.py), {info['cpu']}", "",
              *header_markdown(info, before, after), "",
              f"{len(pil)} demo images ({views} dihedral views each), {len(texts)} demo captions; {args.rounds} "
              f"interleaved rounds after a warm-up; `auto` here = image {resolved.image}, text {resolved.text} "

@@ -13,6 +13,7 @@ after the first query touches an image. Writes bench/results/rerank.md.
 
 from __future__ import annotations
 
+import argparse
 import sys
 import time
 from pathlib import Path
@@ -78,6 +79,10 @@ def measure(pooling: str, lines: int, normalization: str) -> dict:
 
 
 def main() -> None:
+    parser = argparse.ArgumentParser(description="rerank cost per query")
+    parser.add_argument("--name", default="rerank", help="results section bench/results/NAME.md "
+                                                         "(e.g. rerank-epyc for a run on another machine)")
+    name = parser.parse_args().name
     load_start = load_average()
     rows = []
     for pooling, lines, normalization in [("whole", 1, "none"), ("max", 3, "none"), ("whole", 1, "minmax")]:
@@ -86,7 +91,7 @@ def main() -> None:
         rows.append([r["pooling"], r["normalization"], r["batched_ms"], r["single_ms"], r["lookup_ms"],
                      "yes" if max(r["batched_ms"], r["single_ms"]) < 1.0 else "NO"])
     load_end = load_average()
-    from harness import idle_verdict
+    from harness import idle_verdict, machine_info
 
     verdict = idle_verdict(tuple(float(x) for x in load_start.split("/")), tuple(float(x) for x in load_end.split("/")))
     body = "\n".join([
@@ -100,7 +105,8 @@ def main() -> None:
         table(["caption pooling", "coarse normalisation", "ms / query (batched)", "ms / query (one at a time)",
                "of which caption-score lookup (batched)", "< 1 ms"], rows),
     ])
-    path = write_section("rerank", "Rerank cost per query (issue 2)", body)
+    cpu = machine_info()["cpu"]
+    path = write_section(name, "Rerank cost per query (issue 2)" + ("" if name == "rerank" else f", {cpu}"), body)
     print(body)
     print(f"wrote {path}")
 

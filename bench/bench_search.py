@@ -188,7 +188,7 @@ def main() -> None:
                                  20 if args.quick else 200, rounds))
     after = load_average()
     body = render(info, before, after, results)
-    title = "## Stage-1 search speed (issue 12)" + (" -- quick smoke run" if args.quick else "")
+    title = f"## Stage-1 search speed (issue 12), {info['cpu']}" + (" -- quick smoke run" if args.quick else "")
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.with_suffix(".md").write_text(f"{title}\n\nDate: {stamp()}.\n\n{body}\n")
     args.out.with_suffix(".json").write_text(json.dumps(

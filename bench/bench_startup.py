@@ -135,7 +135,7 @@ def main() -> None:
     }
     after = load_average()
     verdict = idle_verdict(before, after, info["cores"])
-    lines = ["# Start-up of `cgrs serve` and `cgrs search` (bench/bench_startup.py)", "",
+    lines = [f"## Start-up of `cgrs serve` and `cgrs search` (bench/bench_startup.py), {info['cpu']}", "",
              *header_markdown(info, before, after), "",
              f"Demo gallery (210 images), default models (`lite` encoder, precision auto; caption transfer; MiniLM); "
              f"`serve`: process start to the first `/api/health` answer; `search`: the whole process for "

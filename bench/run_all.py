@@ -10,8 +10,13 @@ HERE = Path(__file__).resolve().parent
 ORDER = ["quality", "errors", "robustness", "attempts", "search", "embed", "startup", "rerank", "lite", "openai_captioner", "server", "scale", "geotext"]
 
 
+def _kind(path: Path) -> str:
+    """``search-epyc.md`` -> ``search``: a benchmark's runs on other machines sit beside its first."""
+    return path.stem.split("-")[0]
+
+
 def assemble() -> Path:
-    sections = sorted((HERE / "results").glob("*.md"), key=lambda p: (ORDER.index(p.stem) if p.stem in ORDER else 99, p.stem))
+    sections = sorted((HERE / "results").glob("*.md"), key=lambda p: (ORDER.index(_kind(p)) if _kind(p) in ORDER else 99, p.stem))
     text = ["# Benchmark results", "",
             "Each section says the machine and date it was measured on; `make bench` (or `python bench/run_all.py`) "
             "reruns them all, `python bench/run_all.py --assemble` only rebuilds this file.", ""]

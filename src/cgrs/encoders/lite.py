@@ -307,8 +307,9 @@ class ImageBackbone:
     """
 
     # images per forward (each view is one forward of the batch): small batches keep the 128 x 128 maps
-    # in cache; on 2 Xeon cores (fp16) 8 beat 4, 16 and 32 by 8-30% (bench/bench_embed.py --batch-sizes)
-    batch_size = 8
+    # in cache, so the best count halves when the values double in size: in fp16 on 2 Xeon cores 8 beat
+    # 4, 16 and 32 by 8-30%; in fp32 on 2 EPYC cores 4 beat 8 by 21-33% (bench/bench_embed.py --batch-sizes)
+    BATCH_SIZE = {"fp16": 8, "bf16": 8, "fp32": 4}
 
     def __init__(self, device: str | None = None, image_size: int = IMAGE_SIZE,
                  parts: Sequence[str] = tuple(DEFAULT_IMAGE_PARTS), precision: str = "fp32") -> None:
@@ -321,6 +322,7 @@ class ImageBackbone:
         if precision not in ("fp32", "bf16", "fp16"):
             raise ModelLoadError(f"image backbone precision: expected fp32, bf16 or fp16, got {precision!r}")
         self.precision = precision
+        self.batch_size = self.BATCH_SIZE[precision]
         self.spec = image_spec(image_size, self.parts) + ("" if precision == "fp32" else f"/{precision}")
         self.model = build_efficientnet_lite0(image_size).to(self.device)
         self._wanted = {p.partition("_")[0] for p in self.parts}

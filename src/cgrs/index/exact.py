@@ -599,9 +599,9 @@ def _small_exact(queries: np.ndarray, gal: PreparedGallery, k: int) -> tuple[np.
 
 def _dense_exact(queries: np.ndarray, gal: PreparedGallery, k: int) -> tuple[np.ndarray, np.ndarray] | None:
     """A gallery small enough to score whole: fp32 products of every pair, then each query's rows within
-    twice the fp32 error bound of its k-th score re-scored exactly (float64 sums, as ``_rescore``) and
-    ordered as everywhere (score descending, equal scores the higher row first). None when some query
-    keeps too many candidates (bulk near-ties): then the caller scans."""
+    twice the fp32 error bound of its k-th score re-scored exactly (``_rescore``) and ordered as everywhere
+    (score descending, equal scores the higher row first). None when some query keeps too many
+    candidates (bulk near-ties): then the caller scans."""
     gallery = np.concatenate([np.asarray(s, dtype=np.float32) for s in gal.shards]) if len(gal.shards) > 1 \
         else np.asarray(gal.shards[0], dtype=np.float32)
     q = torch.from_numpy(np.ascontiguousarray(queries))
@@ -614,18 +614,14 @@ def _dense_exact(queries: np.ndarray, gal: PreparedGallery, k: int) -> tuple[np.
         # |fl(q.g) - q.g| <= gamma_d |q| |g| for each pair (fp32 sums), so a row whose fp32 score is below
         # the k-th fp32 score by more than twice that cannot be in the exact top k
         slack = 2 * (gamma + 2 * _U32) * torch.linalg.vector_norm(q.double(), dim=1) * gal.max_norm * _SAFETY + 2.0 ** -100
-        floor = (kth.double() - slack).float()
-        width = int((scores >= floor[:, None]).sum(dim=1).max())
-        if width > max(4 * k, 64):
+        keep = scores >= (kth.double() - slack).float()[:, None]
+        if int(keep.sum(dim=1).max()) > max(4 * k, 64):
             return None
-        rows = torch.topk(scores, width, dim=1, sorted=False).indices.numpy()
-    exact = np.empty(rows.shape, dtype=np.float32)
-    step = max(1, RESCORE_BYTES // (4 * d * max(1, width)))
-    for s in range(0, len(rows), step):  # chunks whose gathered rows stay in the cache
-        exact[s:s + step] = np.einsum("qmd,qd->qm", gallery[rows[s:s + step]], queries[s:s + step],
-                                      dtype=np.float64, casting="safe")
-    order = np.lexsort((-rows, -exact), axis=1)[:, :k] if width > 1 else np.zeros((len(rows), k), np.int64)
-    return np.take_along_axis(exact, order, axis=1), np.take_along_axis(rows, order, axis=1).astype(np.int64)
+        cq, rows = (t.numpy() for t in keep.nonzero(as_tuple=True))
+    exact = _rescore(queries, PreparedGallery([gallery], np.zeros(1, np.int64), len(gallery), gal.dim, "fp32", None,
+                                              gal.max_norm, gal.max_norm, 0.0), cq, rows, release=False)
+    _, pick = _select(cq, rows, exact, len(queries), k)  # every query keeps its k fp32 best at least
+    return exact[pick], rows[pick]
 
 
 def _few_exact(queries: np.ndarray, gal: PreparedGallery, k: int, precision: str,
