@@ -779,16 +779,16 @@ class ExactOptions(Options):
     precision: Precision = "auto"
 
 
-@INDEXES.register("exact", "exact cosine search (bf16/fp32 scan, certified, re-scored exactly); "
+@INDEXES.register("exact", "exact cosine search (bf16/fp16/fp32 scan, certified, re-scored exactly); "
                   "precision, query_batch, gallery_block", options=ExactOptions, argument=None)
 class ExactIndex(VectorIndex):
     """Exact search over one matrix or a list of (memory-mapped) shards.
 
-    ``precision``: ``auto`` (bf16 where the CPU has native bf16, else fp32) | ``bf16`` | ``fp32``; the
-    results are the same, only the speed differs. ``query_batch`` / ``gallery_block``: tile sizes;
-    ``release_pages``: hand back a memory-mapped block's pages after it is scanned (default on).
-    ``build`` keeps the bf16 copy of the gallery (2 bytes per value) beside the fp32 rows, which are
-    not copied. Example: ``index = ExactIndex(precision="fp32"); index.build(vectors); index.search(q, 10)``.
+    ``precision``: ``auto`` (bf16 where the CPU has native bf16; else fp32 batches and fp16 for one or
+    two queries, ``resolve_precision``) | ``bf16`` | ``fp16`` | ``fp32``; the results are the same, only
+    the speed differs. ``query_batch`` / ``gallery_block``: tile sizes; ``release_pages``: hand back a
+    memory-mapped block's pages after it is scanned (default on). ``build`` keeps a bf16 or fp16 copy
+    of the gallery (2 bytes per value; none for ``fp32``) beside the fp32 rows, which are not copied. Example: ``index = ExactIndex(precision="fp32"); index.build(vectors); index.search(q, 10)``.
     """
 
     name = "exact"
