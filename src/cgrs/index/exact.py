@@ -638,7 +638,14 @@ def _few_exact(queries: np.ndarray, gal: PreparedGallery, k: int, precision: str
     scores = torch.empty((len(queries), gal.total), dtype=dtype)
     for i in range(len(queries)):
         torch.mv(gal.scan, qscan[i], out=scores[i])
-    thr = _threshold(torch.topk(scores, k, dim=1, sorted=False).values.float().min(1).values, bound_a, bound_b)
+    main = gal.total // GROUP * GROUP
+    if main // GROUP >= k:  # the k-th largest group maximum (k distinct rows' scores) bounds t_k from below:
+        # a top-k over 1/GROUP of the scores
+        maxima = _group_maxima(scores, scores[:, :main].view(len(queries), GROUP, main // GROUP), GROUP)
+        t_k = torch.topk(maxima, k, dim=1, sorted=False).values.min(1).values
+    else:
+        t_k = torch.topk(scores, k, dim=1, sorted=False).values.float().min(1).values
+    thr = _threshold(t_k, bound_a, bound_b)
     cq, rows = (scores >= thr[:, None]).nonzero(as_tuple=True)  # compared as float32
     cq, rows = cq.numpy(), rows.numpy()
     if max_groups is not None and np.bincount(cq, minlength=len(queries)).max() > max_groups * GROUP:
