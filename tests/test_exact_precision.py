@@ -226,6 +226,11 @@ def test_few_queries_scan_the_fp16_copy():
     scores, rows = exact_search(np.zeros((1, gallery.shape[1]), np.float32), prepare_gallery(zeros, "fp16"), K,
                                 precision="fp16", stats=stats, direct_macs=0)
     assert rows[0].tolist() == list(range(len(zeros) - 1, len(zeros) - 1 - K, -1)) and stats["fallback_fp32"] == 1
+    big = queries[:1] * 40000  # beyond fp16's range: that query is scanned in fp32, still exact
+    stats = {}
+    scores, rows = exact_search(big, gal, K, precision="fp16", stats=stats, direct_macs=0)
+    np.testing.assert_array_equal(rows, oracle(big, gallery, K)[1])
+    assert stats["precision"] == "fp32"
     long = gallery * 1000
     assert prepare_gallery(long, "auto").precision == ("bf16" if cpu_features()["native_bf16"] else "fp32")
     with pytest.raises(DataError, match="fp16"):

@@ -618,8 +618,7 @@ def _dense_exact(queries: np.ndarray, gal: PreparedGallery, k: int) -> tuple[np.
         if int(keep.sum(dim=1).max()) > max(4 * k, 64):
             return None
         cq, rows = (t.numpy() for t in keep.nonzero(as_tuple=True))
-    exact = _rescore(queries, PreparedGallery([gallery], np.zeros(1, np.int64), len(gallery), gal.dim, "fp32", None,
-                                              gal.max_norm, gal.max_norm, 0.0), cq, rows, release=False)
+    exact = _rescore(queries, gal, cq, rows, release=False)
     _, pick = _select(cq, rows, exact, len(queries), k)  # every query keeps its k fp32 best at least
     return exact[pick], rows[pick]
 
@@ -627,10 +626,11 @@ def _dense_exact(queries: np.ndarray, gal: PreparedGallery, k: int) -> tuple[np.
 def _few_exact(queries: np.ndarray, gal: PreparedGallery, k: int, precision: str,
                max_groups: int | None) -> tuple[np.ndarray, np.ndarray] | None:
     """At most ``FEW_QUERIES`` queries against the fp16 copy (or a bf16 one, on a CPU without native bf16):
-    one matrix-vector product per query over the whole copy (memory-bound: half the bytes of fp32), the k-th best scan score straight from a
-    top-k of that one row (no grouping: it costs more than it saves for one row), the certified
-    candidates re-scored exactly and ordered as everywhere. None when a query keeps more candidates
-    than ``max_groups`` groups would hold (bulk near-ties): then the caller scans in fp32."""
+    one matrix-vector product per query over the whole copy (memory-bound: half the bytes of fp32), a
+    lower bound of the k-th best scan score from the group maxima (no running bound: the whole row is
+    there), the certified candidates re-scored exactly and ordered as everywhere. None when a query
+    keeps more candidates than ``max_groups`` groups would hold (bulk near-ties): then the caller scans
+    in fp32."""
     dtype = _SCAN_DTYPE[precision]
     q32 = _as_tensor(queries)
     qscan = q32.to(dtype)
@@ -668,8 +668,8 @@ def exact_search(queries: np.ndarray, gallery: np.ndarray | Sequence[np.ndarray]
     Args: ``k`` (clipped to the gallery size); ``query_batch`` / ``gallery_block``: tile sizes;
     ``release`` (default: on) returns the pages of memory-mapped blocks after use; ``precision``:
     ``auto`` | ``bf16`` | ``fp16`` | ``fp32`` scan (``resolve_precision``); ``max_candidates``: groups
-    of ``GROUP`` rows a query may keep in a reduced-precision scan before it falls back to fp32; ``stats``: a dict that receives how many queries
-    fell back (``fallback_fp32``, ``fallback_alone``) and the precision used; ``direct_macs``: problems
+    of ``GROUP`` rows a query may keep in a reduced-precision scan before it falls back to fp32;
+    ``stats``: a dict that receives how many queries fell back (``fallback_fp32``, ``fallback_alone``) and the precision used; ``direct_macs``: problems
     of at most this many multiply-adds (default ``SMALL_MACS``) skip the scan and score every pair
     exactly (0: always scan).
     Returns (scores, indices), each (n_queries, k), best first, equal scores the higher row first;
@@ -704,7 +704,8 @@ def exact_search(queries: np.ndarray, gallery: np.ndarray | Sequence[np.ndarray]
         precision = resolve_precision(precision)
     gal = gallery if prepared and (gallery.precision == precision or precision == "fp32") else \
         prepare_gallery(shards, precision, keep_scan=False, release=release)
-    if precision == "fp16" and gal.max_scan_norm * float(np.linalg.norm(queries, axis=1).max()) > 2.0 ** 15:
+    longest = float(np.linalg.norm(queries, axis=1).max())
+    if precision == "fp16" and max(longest, gal.max_scan_norm * longest) > 2.0 ** 15:
         precision, gal = "fp32", gallery if prepared else prepare_gallery(shards, "fp32", keep_scan=False,
                                                                           release=release)  # fp16 would overflow
     # A small batch (one query) scans longer blocks: the same score-tile size in far fewer calls.
