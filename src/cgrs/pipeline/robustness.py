@@ -148,6 +148,11 @@ class RobustnessReport:
         fig.tight_layout()
         fig.savefig(path, dpi=110)
         plt.close(fig)
+        from PIL import Image
+
+        with Image.open(path) as image:  # a palette PNG: a quarter of the bytes, the same picture to the eye
+            palette = image.convert("RGB").quantize(colors=256)
+        palette.save(path, optimize=True)
 
 
 def _recalls(report) -> Recalls:
