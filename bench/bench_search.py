@@ -83,33 +83,42 @@ def methods_for(gallery: np.ndarray):
     auto.build(gallery)
     scan = auto.describe()["scan"]
     name = f"cgrs exact auto (batch {scan['batch']}, one query {scan['1 query']}; certified)"
-    return {"FAISS IndexFlatIP": lambda q: flat.search(q, K)[1],
-            "cgrs exact fp32": lambda q: exact32.search(q, K)[1],
-            name: lambda q: auto.search(q, K)[1]}, auto
+    methods = {"FAISS IndexFlatIP": lambda q: flat.search(q, K)[1],
+               "cgrs exact fp32": lambda q: exact32.search(q, K)[1],
+               name: lambda q: auto.search(q, K)[1]}
+    single_only = {}
+    if scan["1 query"] != "fp16":  # where auto scans one query otherwise (native bf16): the fp16 copy beside it
+        exact16 = ExactIndex(precision="fp16")
+        exact16.build(gallery)
+        single_only["cgrs exact fp16 copy (one query only)"] = lambda q: exact16.search(q, K)[1]
+    return methods, single_only, auto
 
 
 def bench_gallery(label: str, gallery: np.ndarray, queries: np.ndarray, single: int, rounds: int) -> dict:
     print(f"{label}: {len(gallery):,} x {gallery.shape[1]}, {len(queries):,} queries", flush=True)
     truth = fp32_brute_force(queries, gallery, K)
-    methods, exact16 = methods_for(gallery)
+    methods, single_only, auto = methods_for(gallery)
     agree = {name: identical(fn(queries), truth) for name, fn in methods.items()}
-    fallback = dict(exact16.last_stats)
+    fallback = dict(auto.last_stats)
     ones = queries[:single]
+    agree.update({name: identical(np.concatenate([fn(ones[i:i + 1]) for i in range(len(ones))]), truth[:len(ones)])
+                  for name, fn in single_only.items()})
     batched = interleaved({name: (lambda fn=fn: fn(queries)) for name, fn in methods.items()}, rounds=rounds)
     one = interleaved({name: (lambda fn=fn: [fn(ones[i:i + 1]) for i in range(len(ones))])
-                       for name, fn in methods.items()}, rounds=rounds)
+                       for name, fn in {**methods, **single_only}.items()}, rounds=rounds)
     rows = []
-    for name in methods:
-        rows.append({"method": name, "batched_ms": batched["medians"][name] * 1e3,
-                     "batched_qps": len(queries) / batched["medians"][name],
+    for name in {**methods, **single_only}:
+        both = name in methods
+        rows.append({"method": name, "batched_ms": batched["medians"][name] * 1e3 if both else None,
+                     "batched_qps": len(queries) / batched["medians"][name] if both else None,
                      "single_ms": one["medians"][name] * 1e3 / len(ones),
-                     "speedup_batched": ratio(batched, name, "FAISS IndexFlatIP"),
+                     "speedup_batched": ratio(batched, name, "FAISS IndexFlatIP") if both else None,
                      "speedup_single": ratio(one, name, "FAISS IndexFlatIP"),
                      "identical_top10": agree[name]})
         r = rows[-1]
-        print(f"  {name:<28} batched {r['batched_ms']:9.1f} ms ({r['speedup_batched']:.2f}x FAISS), one query "
-              f"{r['single_ms']:.3f} ms ({r['speedup_single']:.2f}x), identical top-10 {r['identical_top10']:.4f}",
-              flush=True)
+        part = f"batched {r['batched_ms']:9.1f} ms ({r['speedup_batched']:.2f}x FAISS), " if both else ""
+        print(f"  {name:<28} {part}one query {r['single_ms']:.3f} ms ({r['speedup_single']:.2f}x), "
+              f"identical top-10 {r['identical_top10']:.4f}", flush=True)
     return {"label": label, "n": len(gallery), "d": int(gallery.shape[1]), "queries": len(queries),
             "single_queries": len(ones), "rounds": rounds, "rows": rows, "bf16_fallback": fallback,
             "times_batched": batched["times"], "times_single": one["times"]}
@@ -148,8 +157,9 @@ def render(info: dict, before, after, results: list[dict]) -> str:
         "",
         table(["gallery", "method", "batched ms", "batched q/s", "x FAISS (batched)", "one query ms",
                "x FAISS (one query)", "identical top-10"],
-              [[f"{r['label']}: {r['n']:,} x {r['d']}, {r['queries']:,} q", m["method"], m["batched_ms"],
-                m["batched_qps"], m["speedup_batched"], m["single_ms"], m["speedup_single"], m["identical_top10"]]
+              [[f"{r['label']}: {r['n']:,} x {r['d']}, {r['queries']:,} q", m["method"], *(
+                  "-" if x is None else x for x in (m["batched_ms"], m["batched_qps"], m["speedup_batched"])),
+                m["single_ms"], m["speedup_single"], m["identical_top10"]]
                for r in results for m in r["rows"]]),
         "",
         "auto queries that fell back to the fp32 scan (the bound could not certify their k-th place), in the "
