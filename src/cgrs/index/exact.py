@@ -245,9 +245,9 @@ def _fp32_matmul():
 @dataclass
 class PreparedGallery:
     """A gallery ready to scan: the fp32 shards (memory-mapped ones stay so), their row offsets, the
-    bf16 copy (``scan``; None = fp32 scans, or bf16 blocks converted on the fly) and the norms the
-    error bound needs (``max_norm`` = max |g|, ``max_scan_norm`` = max |bf16(g)|, ``max_delta`` =
-    max |bf16(g) - g|)."""
+    reduced copy in ``precision`` (``scan``: bf16 or fp16; None = fp32 scans, or reduced blocks converted
+    on the fly) and the norms the error bound needs (``max_norm`` = max |g|, ``max_scan_norm`` = max
+    |r(g)|, ``max_delta`` = max |r(g) - g|, r the rounding to the copy's precision)."""
 
     shards: list[np.ndarray]
     offsets: np.ndarray
@@ -400,7 +400,7 @@ def _upper(lower: torch.Tensor) -> torch.Tensor:
 
 def _segments(gal: PreparedGallery, block: int, use_scan: bool, first: int | None = None) -> list[tuple[int, int, int]]:
     """(shard, start row in shard, width) of each scanned block; widths are multiples of GROUP except a
-    shard's (or the bf16 copy's) last remainder, scanned as its own narrow block. The very first block
+    shard's (or the reduced copy's) last remainder, scanned as its own narrow block. The very first block
     may be wider (``first`` rows): the running bound it sets decides how much the next blocks keep."""
     parts = [(-1, gal.total)] if use_scan else [(i, len(s)) for i, s in enumerate(gal.shards)]
     out = []
@@ -764,8 +764,8 @@ def working_memory_bytes(n_queries: int, k: int, n_blocks: int, query_batch: int
     one score tile (fp32 at most; the first bf16 block is ``FIRST_BLOCK_SCALE`` blocks wide) plus the
     kept groups (at most ``DEFAULT_MAX_CANDIDATES`` groups of ``GROUP`` scores and their indices per
     query); used by the docs and the benchmark (``k`` and ``n_blocks`` are kept for callers). A
-    memory-mapped gallery adds at most one block of resident pages (``MAX_BLOCK_BYTES``); the bf16
-    copy of an ``ExactIndex`` adds 2 bytes per gallery value."""
+    memory-mapped gallery adds at most one block of resident pages (``MAX_BLOCK_BYTES``); the bf16 or
+    fp16 copy of an ``ExactIndex`` (not at precision ``fp32``) adds 2 bytes per gallery value."""
     qb = min(n_queries, query_batch or DEFAULT_QUERY_BATCH)
     block = gallery_block or DEFAULT_GALLERY_BLOCK
     return 4 * qb * block * FIRST_BLOCK_SCALE + qb * DEFAULT_MAX_CANDIDATES * (4 * GROUP + 32)
