@@ -362,14 +362,17 @@ def _bound(q64: torch.Tensor, qscan: torch.Tensor, gal: PreparedGallery, precisi
 def _threshold(t: torch.Tensor, a: torch.Tensor, b: float) -> torch.Tensor:
     """Lowest scan score that could still belong to the top-k when the k-th best scan score is ``t``:
     ``lo = t - A - B|t|`` bounds the k-th true score from below, and a row qualifies when
-    ``x + A + B|x| >= lo``. Returned as float32, rounded down."""
-    t = t.double()
-    lo = t - a - b * t.abs()
-    x = lo - a
-    thr = torch.where(x >= 0, x / (1 + b), x / (1 - b))
-    thr = torch.where(torch.isfinite(t), thr, t)  # fewer than k groups seen yet: keep everything
-    thr32 = thr.float()
-    return torch.where(thr32.double() > thr, torch.nextafter(thr32, torch.tensor(-math.inf)), thr32)
+    ``x + A + B|x| >= lo``. Returned as float32, rounded down. (In numpy: a handful of values, where each
+    torch call's dispatch would cost more than the arithmetic.)"""
+    t = t.numpy().astype(np.float64)
+    a = a.numpy()
+    with np.errstate(invalid="ignore"):  # -inf t: replaced below
+        lo = t - a - b * np.abs(t)
+        x = lo - a
+        thr = np.where(x >= 0, x / (1 + b), x / (1 - b))
+    thr = np.where(np.isfinite(t), thr, t)  # fewer than k groups seen yet: keep everything
+    thr32 = thr.astype(np.float32)
+    return torch.from_numpy(np.where(thr32.astype(np.float64) > thr, np.nextafter(thr32, np.float32(-np.inf)), thr32))
 
 
 def _product(queries: torch.Tensor, tile: torch.Tensor, out: torch.Tensor) -> None:
