@@ -128,21 +128,19 @@ def topk_rows(scores: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]
 
 @functools.lru_cache(maxsize=1)
 def cpu_features() -> dict:
-    """What the CPU offers for the scan: torch's capability level, the relevant /proc/cpuinfo flags and
-    whether bf16 is native (AMX or AVX-512-BF16, used through oneDNN).
+    """What the CPU offers for the scan: its vendor, torch's capability level, the relevant
+    /proc/cpuinfo flags, whether bf16 is native (AMX or AVX-512-BF16, used through oneDNN) and which
+    library multiplies fp32 (``fp32_gemm``).
 
     Example: ``cpu_features()["native_bf16"]`` is True on a Sapphire Rapids Xeon."""
     flags: set[str] = set()
-    with contextlib.suppress(OSError):
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("flags"):
-                flags = set(line.split(":", 1)[1].split())
-                break
     vendor = ""
     with contextlib.suppress(OSError):
         for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("vendor_id"):
+            if line.startswith("vendor_id") and not vendor:
                 vendor = line.split(":", 1)[1].strip()
+            elif line.startswith("flags"):
+                flags = set(line.split(":", 1)[1].split())
                 break
     wanted = ("avx2", "f16c", "avx512f", "avx512_bf16", "amx_bf16", "amx_tile", "amx_int8", "avx512_fp16")
     present = sorted(f for f in wanted if f in flags)
@@ -154,7 +152,7 @@ def cpu_features() -> dict:
 def fp32_gemm(vendor: str | None = None) -> str:
     """Which library multiplies fp32 matrices for the scan: ``torch`` (MKL) on Intel CPUs, ``numpy``
     (its OpenBLAS) elsewhere, because MKL runs generic AVX2 code on AMD CPUs at half OpenBLAS's speed
-    (EPYC Zen 3, 1,000 x 256 x 51,355: 344 ms vs 162 ms, bench/results/search.md)."""
+    (EPYC Zen 3, 1,000 x 256 x 51,355: 344 ms vs 162 ms, bench/results/attempts-speed.md)."""
     if vendor is None:
         vendor = cpu_features()["vendor"]
     return "torch" if vendor in ("GenuineIntel", "") else "numpy"
@@ -699,10 +697,7 @@ def exact_search(queries: np.ndarray, gallery: np.ndarray | Sequence[np.ndarray]
     if not np.isfinite(queries).all():
         raise DataError("a query vector has a NaN or infinite value: check the encoder's input")
     if precision == "auto":
-        precision = resolve_precision("auto", len(queries))
-        if precision == "fp16":  # few queries, memory-bound: a kept copy (fp16, or bf16) halves the bytes,
-            # converting fp32 blocks on the fly would read them anyway
-            precision = gallery.precision if prepared and gallery.scan is not None else "fp32"
+        precision = _auto_scan(len(queries), gallery.precision if prepared and gallery.scan is not None else None)
     else:
         precision = resolve_precision(precision)
     gal = gallery if prepared and (gallery.precision == precision or precision == "fp32") else \
@@ -774,11 +769,13 @@ def working_memory_bytes(n_queries: int, k: int, n_blocks: int, query_batch: int
     return 4 * qb * block * FIRST_BLOCK_SCALE + qb * DEFAULT_MAX_CANDIDATES * (4 * GROUP + 32)
 
 
-def _describe_scan(precision: str, copy: str, n_queries: int) -> str:
-    if precision != "auto":
-        return precision
+def _auto_scan(n_queries: int, copy: str | None) -> str:
+    """The scan ``auto`` runs for ``n_queries`` over a gallery whose kept copy is in ``copy`` (None: no
+    copy): ``resolve_precision``'s choice, where a few-query fp16 scan takes the copy (fp16, or bf16:
+    memory-bound, either halves the bytes) or, without one, fp32 (converting fp32 blocks on the fly
+    would read them anyway)."""
     scan = resolve_precision("auto", n_queries)
-    return scan if scan in ("bf16", "fp32") or scan == copy else "fp32"
+    return (copy or "fp32") if scan == "fp16" else scan
 
 
 class ExactOptions(Options):
@@ -799,7 +796,8 @@ class ExactIndex(VectorIndex):
     two queries, ``resolve_precision``) | ``bf16`` | ``fp16`` | ``fp32``; the results are the same, only
     the speed differs. ``query_batch`` / ``gallery_block``: tile sizes; ``release_pages``: hand back a
     memory-mapped block's pages after it is scanned (default on). ``build`` keeps a bf16 or fp16 copy
-    of the gallery (2 bytes per value; none for ``fp32``) beside the fp32 rows, which are not copied. Example: ``index = ExactIndex(precision="fp32"); index.build(vectors); index.search(q, 10)``.
+    of the gallery (2 bytes per value; none for ``fp32``) beside the fp32 rows, which are not copied.
+    Example: ``index = ExactIndex(precision="fp32"); index.build(vectors); index.search(q, 10)``.
     """
 
     name = "exact"
@@ -811,7 +809,6 @@ class ExactIndex(VectorIndex):
         self.release_pages = release_pages
         resolve_precision(precision)  # a wrong name fails here, before any vector is read
         self.precision = precision
-        self.requested_precision = precision
         self._gallery: PreparedGallery | None = None
         self.last_stats: dict = {}
 
@@ -831,7 +828,11 @@ class ExactIndex(VectorIndex):
     def describe(self) -> dict:
         copy = self._gallery.precision if self._gallery is not None else \
             (copy_precision() if self.precision == "auto" else self.precision)
+        kept = None if copy == "fp32" else copy
+
+        def scan(n: int) -> str:
+            return _auto_scan(n, kept) if self.precision == "auto" else self.precision
+
         return {"name": self.name, "size": self.size, "query_batch": self.query_batch or DEFAULT_QUERY_BATCH,
                 "gallery_block": self.gallery_block or DEFAULT_GALLERY_BLOCK, "precision": self.precision,
-                "copy": copy, "scan": {"1 query": _describe_scan(self.precision, copy, 1),
-                                       "batch": _describe_scan(self.precision, copy, DEFAULT_QUERY_BATCH)}}
+                "copy": copy, "scan": {"1 query": scan(1), "batch": scan(DEFAULT_QUERY_BATCH)}}
