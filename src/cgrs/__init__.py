@@ -21,9 +21,9 @@ _EXPORTS = {
     "Retriever": "cgrs.pipeline.retriever",
     "Pipeline": "cgrs.pipeline.core",
     "PipelineConfig": "cgrs.pipeline.config",
-    "Hit": "cgrs.pipeline.ranking",
-    "Ranked": "cgrs.pipeline.ranking",
-    "Candidates": "cgrs.pipeline.ranking",
+    "Hit": "cgrs.fusion",
+    "Ranked": "cgrs.fusion",
+    "Candidates": "cgrs.fusion",
     "open_dataset": "cgrs.data.readers",
     "Dataset": "cgrs.data.dataset",
     "CgrsError": "cgrs.errors",
@@ -37,9 +37,9 @@ if TYPE_CHECKING:  # for type checkers and IDEs; at run time these load lazily
     from .data.dataset import Dataset
     from .data.readers import open_dataset
     from .errors import CgrsError, DataError
+    from .fusion import Candidates, Hit, Ranked
     from .pipeline.config import PipelineConfig
     from .pipeline.core import Pipeline
-    from .pipeline.ranking import Candidates, Hit, Ranked
     from .pipeline.retriever import Retriever
 
 

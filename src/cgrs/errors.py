@@ -22,3 +22,14 @@ class ImageLoadError(CgrsError, OSError):
 
 class ModelLoadError(CgrsError, OSError):
     """A model folder or checkpoint that cannot be loaded."""
+
+
+def check_text(text: str, what: str = "text") -> str:
+    """``text`` if it is valid Unicode text, else a ``DataError`` naming ``what`` and the first lone surrogate
+    (``"\\ud800"``: JSON escapes and undecodable shell arguments make them; no model or file can take them)."""
+    try:
+        text.encode("utf-8")
+    except UnicodeEncodeError as exc:
+        raise DataError(f"{what} {text[:60]!r}: character {exc.start + 1} is a lone surrogate "
+                        f"({text[exc.start]!r}), not text; fix the encoding") from None
+    return text

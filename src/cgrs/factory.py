@@ -30,98 +30,62 @@ if TYPE_CHECKING:  # the pipeline package imports this module
     from .pipeline.config import PipelineConfig
     from .text import SentenceEncoder
 
-PYTHON = "Python"
-
 # Captioner backends that embed images with a dual encoder, and the encoder backend whose model they can
 # take from stage 1 (``build_captioner``): ``retrieval`` runs the reference set's ``lite`` model.
 ENCODER_SHARING = {"retrieval": "lite"}
 
 
-def config_sources(cfg: PipelineConfig) -> dict[str, str]:
-    """Where each field (``"encoder"``) and option (``"captioner_options.k"``) of ``cfg`` came from, as
-    ``PipelineConfig.load`` recorded it ("config file X", "flag"); empty for a config built in Python."""
-    private = getattr(cfg, "__pydantic_private__", None) or {}
-    return dict(private.get("_sources") or {})
-
-
-def option_sources(cfg: PipelineConfig, field: str, options: Mapping[str, Any],
-                   injected: Mapping[str, str] | None = None) -> dict[str, str]:
-    """The ``source`` mapping ``Registry.validate`` takes for the role ``field`` ("encoder"): "*" for the
-    spec, one label per option (``injected``: labels of options the pipeline added, e.g. ``device``)."""
-    injected = injected or {}
-    recorded = config_sources(cfg)
-    table = recorded.get(f"{field}_options", PYTHON)
-    out = {"*": recorded.get(field, PYTHON)}
-    for key in options:
-        out[key] = recorded.get(f"{field}_options.{key}") or injected.get(key) or table
-    return out
-
-
-def _with_device(cfg: PipelineConfig, options: Mapping[str, Any]) -> tuple[dict[str, Any], dict[str, str]]:
-    values = dict(options)
-    injected: dict[str, str] = {}
-    if cfg.device and "device" not in values:
-        values["device"] = cfg.device
-        injected["device"] = config_sources(cfg).get("device", PYTHON)
-    return values, injected
-
-
-def _roles(cfg: PipelineConfig, resolve_prompt: bool = False) -> list[tuple[Registry, str, str, dict[str, Any], dict[str, str]]]:
-    """(registry, config field, spec, options as the factory gets them, sources) for every configured role."""
+def _roles(cfg: PipelineConfig) -> list[tuple[Registry, str, str, dict[str, Any]]]:
+    """(registry, config field, spec, options) for every configured role."""
     from .captioners import CAPTIONERS
     from .encoders import ENCODERS, RESCORERS
+    from .executors import EXECUTORS
     from .index import INDEXES
     from .text import TEXT_ENCODERS
 
-    roles = []
-    options, injected = _with_device(cfg, cfg.encoder_options)
-    roles.append((ENCODERS, "encoder", cfg.encoder, options, option_sources(cfg, "encoder", options, injected)))
+    roles = [(ENCODERS, "encoder", cfg.encoder, cfg.encoder_options),
+             (EXECUTORS, "executor", cfg.executor, cfg.executor_options)]
     if cfg.rescorer:
-        options, injected = _with_device(cfg, cfg.rescorer_options)
-        roles.append((RESCORERS, "rescorer", cfg.rescorer, options, option_sources(cfg, "rescorer", options, injected)))
-    options = dict(cfg.index_options)
-    roles.append((INDEXES, "index", cfg.index, options, option_sources(cfg, "index", options, {})))
-    options, injected = dict(cfg.captioner_options), {}
-    if cfg.prompt is not None and "prompt" not in options:
-        if resolve_prompt:
-            from .captioners import resolve_prompt as read_prompt
-
-            options["prompt"] = read_prompt(cfg.prompt)
-        else:
-            options["prompt"] = cfg.prompt
-        injected["prompt"] = config_sources(cfg).get("prompt", PYTHON)
-    roles.append((CAPTIONERS, "captioner", cfg.captioner, options, option_sources(cfg, "captioner", options, injected)))
-    options, injected = _with_device(cfg, cfg.text_encoder_options)
-    roles.append((TEXT_ENCODERS, "text_encoder", cfg.text_encoder, options,
-                  option_sources(cfg, "text_encoder", options, injected)))
-    return roles
+        roles.append((RESCORERS, "rescorer", cfg.rescorer, cfg.rescorer_options))
+    return roles + [(INDEXES, "index", cfg.index, cfg.index_options),
+                    (CAPTIONERS, "captioner", cfg.captioner, cfg.captioner_options),
+                    (TEXT_ENCODERS, "text_encoder", cfg.text_encoder, cfg.text_encoder_options)]
 
 
-def validate_config(cfg: PipelineConfig) -> None:
-    """Check every backend spec of ``cfg`` and its options; loads no model, reads no image. (The executor is
-    checked by ``cgrs.executors.validate_executor``: the executors import this module, not the reverse;
-    ``Pipeline`` calls both.)
+def _context(cfg: PipelineConfig, field: str, build: bool) -> dict[str, Any]:
+    """The pipeline-wide values a backend gets where its options declare them."""
+    context: dict[str, Any] = {"device": cfg.device, "cache_dir": cfg.cache_dir}
+    if field == "captioner" and cfg.prompt is not None:
+        from .captioners import resolve_prompt
+
+        context["prompt"] = resolve_prompt(cfg.prompt) if build else cfg.prompt
+    return context
+
+
+def validate_config(cfg: PipelineConfig, source: str | None = None) -> None:
+    """Check every backend spec of ``cfg`` (the executor too) and its options; loads no model, reads no image.
 
     Args:
         cfg: the pipeline configuration.
+        source: where its values came from, for the message ("config file cgrs.toml").
     Raises:
         UnknownBackendError or DataError: one line naming the backend, the option, what is allowed and
-        where the value came from (a flag, the config file, Python).
+        where the value came from.
     Example:
         >>> from cgrs.pipeline.config import PipelineConfig
         >>> validate_config(PipelineConfig(captioner_options={"rule": "nope"}))
         Traceback (most recent call last):
         ...
-        cgrs.errors.DataError: captioner 'retrieval' option rule: expected one of 'consensus', 'vote', 'cross', got 'nope' (from Python)
+        cgrs.errors.DataError: captioner 'retrieval' option rule: expected one of 'consensus', 'vote', 'cross', got 'nope'
     """
-    for registry, _field, spec, options, source in _roles(cfg):
-        registry.validate(spec, options, source)
+    for registry, field, spec, options in _roles(cfg):
+        registry.validate(spec, options, source, _context(cfg, field, build=False))
 
 
 def _build(cfg: PipelineConfig, field: str, objects: Mapping[str, Any] | None = None) -> Any:
-    for registry, name, spec, options, source in _roles(cfg, resolve_prompt=field == "captioner"):
+    for registry, name, spec, options in _roles(cfg):
         if name == field:
-            return registry.create(spec, source, objects=objects, **options)
+            return registry.create(spec, context=_context(cfg, field, build=True), objects=objects, **options)
     return None
 
 
@@ -204,5 +168,4 @@ def open_embedding_store(cfg: PipelineConfig, encoder_id: str) -> EmbeddingStore
 
 
 __all__ = ["ENCODER_SHARING", "build_captioner", "build_encoder", "build_index", "build_rescorer", "build_text_encoder",
-           "config_sources", "open_caption_store", "open_embedding_store", "option_sources", "shares_stage1_encoder",
-           "validate_config"]
+           "open_caption_store", "open_embedding_store", "shares_stage1_encoder", "validate_config"]

@@ -23,7 +23,6 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, create_model
 from .errors import DataError, UnknownBackendError
 
 T = TypeVar("T")
-Source = str | Mapping[str, str] | None
 
 _NONE_TEXT = {"none", "null"}
 _PYDANTIC_TEXT = {  # pydantic error types -> the phrase a user reads
@@ -78,22 +77,14 @@ def _literals(hint: Any) -> list[Any]:
     return [value for arg in typing.get_args(hint) for value in _literals(arg)]
 
 
-def _where(source: Source, key: str | None) -> str:
-    if isinstance(source, Mapping):
-        found = source.get(key) if key is not None else None
-        return found or source.get("*") or "Python"
-    return source or ""
-
-
-def option_error(owner: str, options: type[BaseModel], exc: ValidationError, source: Source = None) -> DataError:
+def option_error(owner: str, options: type[BaseModel], exc: ValidationError, source: str | None = None) -> DataError:
     """One DataError line for the first problem of ``exc``: the backend, the option, what is allowed, the
     value given and where it came from."""
     error = exc.errors()[0]
     loc = error["loc"]
     # ("config", "str"): a union member's tag after the field name, not a nested key; ("exclude", 0) is one
     key = (str(loc[0]) if len(loc) > 1 and isinstance(loc[1], str) else ".".join(map(str, loc))) or None
-    where = _where(source, key)
-    suffix = f" (from {where})" if where else ""
+    suffix = f" (from {source})" if source else ""
     by_name = {field.alias or name: field for name, field in options.model_fields.items()}
     if error["type"] == "extra_forbidden":
         return DataError(f"{owner}: unknown option {key!r}{suffix}; known: {', '.join(sorted(by_name)) or 'none'}")
@@ -117,7 +108,7 @@ def option_error(owner: str, options: type[BaseModel], exc: ValidationError, sou
     return DataError(f"{owner}{where_key}: {text}{given}{suffix}")
 
 
-def validate_options(options: type[BaseModel], values: Mapping[str, Any], owner: str, source: Source = None) -> BaseModel:
+def validate_options(options: type[BaseModel], values: Mapping[str, Any], owner: str, source: str | None = None) -> BaseModel:
     """``options(**values)``, a validation error turned into one DataError line (see ``option_error``)."""
     try:
         return options.model_validate(dict(values))
@@ -221,14 +212,13 @@ class Registry(Generic[T]):
     def describe(self) -> dict[str, str]:
         return {name: self._backends[name].help for name in self.names()}
 
-    def backend(self, spec: str, source: Source = None) -> Backend:
+    def backend(self, spec: str, source: str | None = None) -> Backend:
         """The backend ``spec`` names; an unknown name raises with the known ones listed."""
         name, _ = self.split(spec)
         found = self._backends.get(name)
         if found is None:
-            where = _where(source, None)
             raise UnknownBackendError(f"unknown {self.role} backend {spec!r}; known: {', '.join(self.names()) or 'none'}"
-                                      f"{f' (from {where})' if where else ''}")
+                                      f"{f' (from {source})' if source else ''}")
         return found
 
     @staticmethod
@@ -236,16 +226,18 @@ class Registry(Generic[T]):
         name, sep, arg = spec.partition(":")
         return name.strip(), (arg if sep else None)
 
-    def validate(self, spec: str, options: Mapping[str, Any] | None = None, source: Source = None) -> dict[str, Any]:
+    def validate(self, spec: str, options: Mapping[str, Any] | None = None, source: str | None = None,
+                 context: Mapping[str, Any] | None = None) -> dict[str, Any]:
         """Check name, argument and options of ``spec`` without building anything (no model loads).
 
         Args:
             spec: ``name`` or ``name:argument``.
             options: keyword options for the factory (text values convert to the declared types).
-            source: where the values came from, for the message: one label ("config file cgrs.toml")
-                or a mapping option -> label ("*" for the spec and the rest).
+            source: where the values came from, for the message ("config file cgrs.toml", "--set").
+            context: pipeline-wide values (``device``, ``prompt``, ``cache_dir``) given to the backends whose
+                options declare them, unless the options set them.
         Returns:
-            the validated options that were given, typed (what ``create`` passes to the factory).
+            the validated options that were given (context included), typed: what ``create`` passes on.
         Raises:
             UnknownBackendError for an unknown name, DataError (one line) for a bad argument or option.
         Example:
@@ -256,8 +248,7 @@ class Registry(Generic[T]):
         backend = self.backend(spec, source)
         _, arg = self.split(spec)
         owner = f"{self.role} {backend.name!r}"
-        where = _where(source, None)
-        suffix = f" (from {where})" if where else ""
+        suffix = f" (from {source})" if source else ""
         if backend.argument is None and arg is not None:
             raise DataError(f"{owner} takes no argument, got {spec!r}{suffix}; use {backend.name!r}")
         if backend.required and not arg:
@@ -265,11 +256,12 @@ class Registry(Generic[T]):
         values = dict(options or {})
         if backend.options is None:
             return values
-        model = validate_options(backend.options, values, owner, source)
-        return model.model_dump(exclude_unset=True)
+        declared = backend.options.model_fields
+        values.update({k: v for k, v in (context or {}).items() if k in declared and k not in values and v is not None})
+        return validate_options(backend.options, values, owner, source).model_dump(exclude_unset=True)
 
-    def create(self, spec: str, source: Source = None, *, objects: Mapping[str, Any] | None = None,
-               **options: Any) -> T:
+    def create(self, spec: str, source: str | None = None, *, context: Mapping[str, Any] | None = None,
+               objects: Mapping[str, Any] | None = None, **options: Any) -> T:
         """Validate (see ``validate``), then build the backend that ``spec`` names.
 
         ``objects``: components already built that the factory takes as keywords besides its options (the
@@ -283,7 +275,7 @@ class Registry(Generic[T]):
         """
         backend = self.backend(spec, source)
         _, arg = self.split(spec)
-        kwargs = {**self.validate(spec, options, source), **(objects or {})}
+        kwargs = {**self.validate(spec, options, source, context), **(objects or {})}
         return backend.factory(arg, **kwargs) if arg is not None else backend.factory(**kwargs)
 
 

@@ -10,24 +10,8 @@ import typer
 from rich.table import Table
 
 from ..errors import DataError
-from ..pipeline import Pipeline
 from .app import app
-from .common import (
-    CacheOpt,
-    CaptionerOpt,
-    ConfigOpt,
-    DeviceOpt,
-    EncoderOpt,
-    PoolingOpt,
-    PromptOpt,
-    RescorerOpt,
-    TextEncoderOpt,
-    TopKOpt,
-    build_config,
-    console,
-    out,
-    progress_bars,
-)
+from .common import console, open_pipeline, out, pipeline_flags, progress_bars
 
 
 def _command_line(ctx: typer.Context) -> str:
@@ -49,38 +33,33 @@ def _normalizations(text: str) -> tuple[str, ...]:
 
 
 @app.command()
-def calibrate(ctx: typer.Context,
+@pipeline_flags
+def calibrate(ctx: typer.Context, flags: dict,
               data: Annotated[Path, typer.Option("--data", "-d", help="captions JSONL (file or folder) to fit on")],
               split: Annotated[str, typer.Option("--split", help="split to fit on (never the one you evaluate on)")] = "train",
-              config: ConfigOpt = None, encoder: EncoderOpt = None, rescorer: RescorerOpt = None,
-              captioner: CaptionerOpt = None, prompt: PromptOpt = None, text_encoder: TextEncoderOpt = None,
-              top_k: TopKOpt = None, caption_pooling: PoolingOpt = None, cache_dir: CacheOpt = None,
-              device: DeviceOpt = None,
               folds: Annotated[int, typer.Option("--folds", help="cross-validation folds (stratified by class)")] = 8,
               alpha_step: Annotated[float, typer.Option("--alpha-step", help="alpha grid step over [0, 1]")] = 0.05,
               normalizations: Annotated[str, typer.Option("--normalizations", help="coarse-score normalisations tried")] = "none,minmax,zscore",
               seed: Annotated[int, typer.Option("--seed", help="fold assignment seed")] = 0,
-              output: Annotated[Optional[Path], typer.Option("--output", "-o", help="calibration file to update (default: calibration.json beside the captioner's reference set, else in the cache folder)")] = None) -> None:
+              output: Annotated[Optional[Path], typer.Option("--output", "-o", help="calibration file to update (default: --calibration, else calibration.json in the cache folder, which later runs read)")] = None) -> None:
     """Fit alpha and the normalisation for the (encoder, captioner, sentence encoder) triple by k-fold
     cross-validation on a train split; the result becomes the triple's default alpha."""
     from ..data import read_captions_jsonl
-    from ..fusion.calibration import CalibrationSettings, default_calibration_path, write_calibration
-    from ..pipeline.calibrate import calibrate as run_calibrate
+    from ..fusion.calibration import CalibrationSettings, calibration_files, write_calibration
+    from ..pipeline import calibrate as run_calibrate
 
     if not 0 < alpha_step <= 1:
         raise DataError(f"--alpha-step must be in (0, 1], got {alpha_step}")
     steps = int(round(1 / alpha_step))
     alphas = tuple(sorted({round(min(1.0, i * alpha_step), 4) for i in range(steps + 1)} | {1.0}))
-    cfg = build_config(config, encoder=encoder, rescorer=rescorer, captioner=captioner, prompt=prompt,
-                       text_encoder=text_encoder, top_k=top_k, caption_pooling=caption_pooling, cache_dir=cache_dir,
-                       device=device)
-    pipe = Pipeline(cfg)
+    pipe = open_pipeline(flags, cache="write")
+    cfg = pipe.config
     dataset = read_captions_jsonl(data, split=split)
     settings = CalibrationSettings(folds=folds, alphas=alphas, normalizations=_normalizations(normalizations), seed=seed)
     with progress_bars() as bars:
         result = run_calibrate(pipe, dataset, settings, bars, log=console.print)
     result.command = _command_line(ctx)
-    path = write_calibration(result, output or default_calibration_path(cfg, pipe.captioner))
+    path = write_calibration(result, output or calibration_files(cfg, pipe.captioner)[0])
 
     table = Table(title=f"{result.data} split {result.split}: {folds}-fold cross-validation, strict text-to-image "
                         "(R@1 / R@5 / R@10)")
@@ -98,6 +77,9 @@ def calibrate(ctx: typer.Context,
               f"{result.objective_name}; chosen - coarse {diff['mean']:+.2f} ± {diff['se_over_folds']:.2f} over folds)")
     out.print("best alpha per normalisation: " + ", ".join(f"{n} {v['alpha']:g} ({v['objective']:.2f})"
                                                             for n, v in result.by_normalization.items()))
-    out.print(f"wrote {path}; it is now the default alpha for {result.key['encoder']} + {result.key['captioner']} + "
-              f"{result.key['text_encoder']} (an explicit --alpha wins)")
+    triple = f"{result.key['encoder']} + {result.key['captioner']} + {result.key['text_encoder']}"
+    if path.resolve() in [p.resolve() for p in calibration_files(cfg, pipe.captioner)]:
+        out.print(f"wrote {path}; it is now the default alpha for {triple} with this cache (an explicit --alpha wins)")
+    else:
+        out.print(f"wrote {path}; pass --calibration {path} (or set calibration in the config) to use it for {triple}")
     pipe.close()

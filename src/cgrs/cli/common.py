@@ -1,76 +1,157 @@
-"""Options shared by the commands, config assembly, dataset opening and progress bars."""
+"""What the commands share: the pipeline and dataset flags (declared once), config assembly, consoles,
+progress bars and the checks run before any work."""
 
 from __future__ import annotations
 
 import contextlib
+import functools
+import inspect
 import math
 import os
+import sys
 import tempfile
 from pathlib import Path
-from typing import Annotated, Callable, Iterator, Optional
+from typing import Annotated, Any, Callable, Iterator, Optional
 
+import tomllib
 import typer
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
+from rich.text import Text
 
-from ..assets import DEMO_GALLERY
-from ..data import Dataset, open_dataset
-from ..errors import DataError
-from ..executors import validate_executor
-from ..factory import validate_config
-from ..pipeline import PipelineConfig
+from ..errors import DataError, check_text
 
-console = Console(stderr=True)
-out = Console()
+# User and model text is data: no console reads markup. Piped or redirected output keeps its full width.
+_WIDE = 1 << 16
+console = Console(stderr=True, markup=False, highlight=False, soft_wrap=True,
+                  width=None if sys.stderr.isatty() else _WIDE)
+out = Console(markup=False, highlight=False, soft_wrap=True, width=None if sys.stdout.isatty() else _WIDE)
 
-ConfigOpt = Annotated[Optional[Path], typer.Option("--config", "-c", help="TOML config file; flags override its values")]
-DataOpt = Annotated[Optional[Path], typer.Option("--data", "-d", help="captions JSONL (file or folder), GeoText .json, or image folder; default: the demo gallery")]
-SplitOpt = Annotated[Optional[str], typer.Option("--split", help="split of a captions JSONL (default: val for the demo gallery, all otherwise)")]
-QueriesOpt = Annotated[Optional[Path], typer.Option("--queries", help="queries file (q_00001<TAB>text) for an image folder")]
-ImageRootOpt = Annotated[Optional[Path], typer.Option("--image-root", help="image root of a GeoText json (default: its folder)")]
-OffByOneOpt = Annotated[bool, typer.Option("--off-by-one", help="GeoText: the official code's building-id quirk (for leaderboard comparison)")]
-EncoderOpt = Annotated[Optional[str], typer.Option("--encoder", "-e", help="stage-1 encoder: lite | hf:<model> | geotext:<checkpoint>")]
-IndexOpt = Annotated[Optional[str], typer.Option("--index", help="exact | faiss-flat | faiss-hnsw | faiss-ivf")]
-RescorerOpt = Annotated[Optional[str], typer.Option("--rescorer", help="optional rescoring stage, e.g. geotext-itm:<checkpoint>")]
-KItmOpt = Annotated[Optional[int], typer.Option("--k-itm", help="candidates the rescorer rescores (default 256)")]
-CaptionerOpt = Annotated[Optional[str], typer.Option("--captioner", help="retrieval | openai:<model> | transformers:<model>")]
-PromptOpt = Annotated[Optional[str], typer.Option("--prompt", help="caption prompt text or @file (default: the paper's)")]
-TextEncoderOpt = Annotated[Optional[str], typer.Option("--text-encoder", help="minilm | st:<model> | bert-mean:<model>")]
-TopKOpt = Annotated[Optional[int], typer.Option("--top-k", help="candidates re-ranked with captions (default 20)")]
-AlphaOpt = Annotated[Optional[float], typer.Option("--alpha", help="weight of the coarse score (default 0.3)")]
-NormOpt = Annotated[Optional[str], typer.Option("--normalization", help="coarse-score normalisation: auto | none | minmax | zscore")]
-PoolingOpt = Annotated[Optional[str], typer.Option("--caption-pooling", help="whole | max (best line of a multi-line caption)")]
+ConfigOpt = Annotated[Optional[Path], typer.Option("--config", "-c", help="TOML config file (top level or a [pipeline] table; relative paths are the file's); flags override its values")]
 CacheOpt = Annotated[Optional[Path], typer.Option("--cache-dir", help="where the embedding and caption stores live (default: CGRS_CACHE_DIR, else the user cache folder, e.g. ~/.cache/cgrs)")]
 DeviceOpt = Annotated[Optional[str], typer.Option("--device", help="cpu | cuda | cuda:1 ... (default: cuda when available)")]
-ExecutorOpt = Annotated[Optional[str], typer.Option("--executor", help="local | ray")]
+SetOpt = Annotated[Optional[list[str]], typer.Option("--set", help="any config value, KEY=VALUE or SECTION.KEY=VALUE, e.g. top_k=30, encoder_options.precision=fp32, captioner_options.concurrency=16 (TOML values; repeatable)")]
+
+# The flags of every command that builds a pipeline, declared once (``pipeline_flags``); None = not given.
+PIPELINE_FLAGS: dict[str, Any] = {
+    "config": ConfigOpt,
+    "encoder": Annotated[Optional[str], typer.Option("--encoder", "-e", help="stage-1 encoder: lite | lite:<folder> | hf:<model> | geotext:<checkpoint>")],
+    "index": Annotated[Optional[str], typer.Option("--index", help="exact | faiss-flat | faiss-hnsw | faiss-ivf")],
+    "rescorer": Annotated[Optional[str], typer.Option("--rescorer", help="optional rescoring stage, e.g. geotext-itm:<checkpoint>")],
+    "k_itm": Annotated[Optional[int], typer.Option("--k-itm", help="candidates the rescorer rescores (default 256)")],
+    "captioner": Annotated[Optional[str], typer.Option("--captioner", help="retrieval | openai:<model> | transformers:<model>")],
+    "prompt": Annotated[Optional[str], typer.Option("--prompt", help="caption prompt text or @file (default: the paper's)")],
+    "text_encoder": Annotated[Optional[str], typer.Option("--text-encoder", help="minilm | st:<model> | bert-mean:<model>")],
+    "top_k": Annotated[Optional[int], typer.Option("--top-k", help="candidates re-ranked with captions (default 20, the paper's); results beyond them follow in coarse order")],
+    "alpha": Annotated[Optional[float], typer.Option("--alpha", help="weight of the coarse score in [0, 1] (default: the calibrated alpha of the captioner, else the paper's 0.3)")],
+    "normalization": Annotated[Optional[str], typer.Option("--normalization", help="coarse-score normalisation: auto | none | minmax | zscore")],
+    "caption_pooling": Annotated[Optional[str], typer.Option("--caption-pooling", help="whole | max (best line of a multi-line caption)")],
+    "calibration": Annotated[Optional[Path], typer.Option("--calibration", help="calibration file for the default alpha (default: the cache folder's, then the shipped one)")],
+    "cache_dir": CacheOpt,
+    "device": DeviceOpt,
+    "executor": Annotated[Optional[str], typer.Option("--executor", help="local | ray (options: --set executor_options.KEY=VALUE)")],
+    "set": SetOpt,
+}
+DATA_FLAGS: dict[str, Any] = {
+    "data": Annotated[Optional[Path], typer.Option("--data", "-d", help="image folder, captions JSONL (file or folder) or GeoText .json; default: the demo gallery")],
+    "split": Annotated[Optional[str], typer.Option("--split", help="split of a captions JSONL (default: val for the demo gallery, all otherwise)")],
+    "queries": Annotated[Optional[Path], typer.Option("--queries", help="queries file (q_00001<TAB>text) for an image folder")],
+    "image_root": Annotated[Optional[Path], typer.Option("--image-root", help="image root of a GeoText json (default: its folder)")],
+    "off_by_one": Annotated[bool, typer.Option("--off-by-one", help="GeoText: the official code's building-id quirk (for leaderboard comparison)")],
+}
 
 
-def build_config(config: Optional[Path], cache: Optional[str] = None, **flags) -> PipelineConfig:
-    """The config file's values, then the flags that are not None; with ``cache`` ("write": the command
-    stores into the cache; "read": a read-only cache will do) the cache folder is checked (and created)
-    before any work (``check_cache_dir``)."""
-    cfg = PipelineConfig.load(config, **flags)
-    validate_config(cfg)  # a bad backend or option fails before the cache folder is touched
-    validate_executor(cfg)
+def _adds(group: str, flags: dict[str, Any]) -> Callable[[Callable], Callable]:
+    """A decorator adding ``flags`` to a command's options; the command gets them as one dict ``group``."""
+    def decorator(command: Callable) -> Callable:
+        signature = inspect.signature(command, eval_str=True)
+        own = [p for name, p in signature.parameters.items() if name != group]
+        added = [inspect.Parameter(name, inspect.Parameter.KEYWORD_ONLY, default=False if name == "off_by_one" else None,
+                                   annotation=annotation) for name, annotation in flags.items()]
+
+        @functools.wraps(command)
+        def wrapper(*args: Any, **kwargs: Any) -> Any:
+            return command(*args, **{group: {name: kwargs.pop(name) for name in flags}}, **kwargs)
+
+        params = own + added
+        wrapper.__signature__ = signature.replace(parameters=params)
+        wrapper.__annotations__ = {p.name: p.annotation for p in params}
+        del wrapper.__wrapped__  # typer must read the new signature, not the command's
+        return wrapper
+
+    return decorator
+
+
+pipeline_flags = _adds("flags", PIPELINE_FLAGS)
+data_flags = _adds("data", DATA_FLAGS)
+
+
+def parse_set(pairs: list[str] | None) -> dict[str, Any]:
+    """``--set`` pairs as config values: ``top_k=30`` -> {"top_k": 30}, ``encoder_options.precision=fp32`` ->
+    {"encoder_options": {"precision": "fp32"}}; a value is read as TOML, else kept as text."""
+    values: dict[str, Any] = {}
+    for pair in pairs or ():
+        key, sep, raw = pair.partition("=")
+        section, _, name = key.strip().rpartition(".")
+        if not sep or not name or "." in section:
+            raise DataError(f"--set {pair!r}: expected KEY=VALUE or SECTION.KEY=VALUE")
+        try:
+            value = tomllib.loads(f"v = {raw.strip()}")["v"]
+        except tomllib.TOMLDecodeError:
+            value = raw.strip()
+        if section:
+            values.setdefault(section, {})[name.replace("-", "_")] = value
+        else:
+            values[name] = value
+    return values
+
+
+def build_config(config: Optional[Path] = None, cache: Optional[str] = None, **flags: Any):
+    """The config file's values, then the flags that are not None (``set``: the ``--set`` pairs, beneath the
+    named flags); with ``cache`` ("write": the command stores into the cache; "read": a read-only cache will
+    do) the cache folder is checked (and created) before any work (``check_cache_dir``)."""
+    from ..pipeline import PipelineConfig
+
+    values = parse_set(flags.pop("set", None))
+    for key, value in flags.items():
+        if value is not None:
+            values[key] = {**values.get(key, {}), **value} if isinstance(value, dict) else value
+    cfg = PipelineConfig.load(config, **values)
     if cache is not None:
-        check_cache_dir(cfg.cache_dir, cache_dir_source(flags.get("cache_dir"), config), writable=cache == "write")
+        where = "--cache-dir" if "cache_dir" in values else "cache_dir of the config" if config else \
+            "CGRS_CACHE_DIR" if os.environ.get("CGRS_CACHE_DIR", "").strip() else "the default cache folder"
+        check_cache_dir(cfg.cache_dir, where, writable=cache == "write")
     return cfg
 
 
-def load_dataset(data: Optional[Path], split: Optional[str], queries: Optional[Path] = None,
-                 image_root: Optional[Path] = None, off_by_one: bool = False) -> Dataset:
-    if data is None:
-        return open_dataset(DEMO_GALLERY, split or "val")
-    return open_dataset(data, split, queries, image_root, off_by_one)
+def open_pipeline(flags: dict[str, Any], cache: Optional[str] = "read", **values: Any):
+    """The ``Pipeline`` of the pipeline flags (plus ``values``), checked before any model loads."""
+    from ..pipeline import Pipeline
+
+    return Pipeline(build_config(cache=cache, **{**flags, **{k: v for k, v in values.items() if v is not None}}))
+
+
+def load_dataset(data: dict[str, Any]):
+    """The dataset the data flags name (the demo gallery's val split by default)."""
+    from ..assets import DEMO_GALLERY
+    from ..data import open_dataset
+
+    if data.get("data") is None:
+        return open_dataset(DEMO_GALLERY, data.get("split") or "val")
+    return open_dataset(data["data"], data.get("split"), data.get("queries"), data.get("image_root"),
+                        bool(data.get("off_by_one")))
+
+
+def _columns() -> tuple:
+    return (TextColumn("{task.description:<16}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+            TextColumn("eta"), TimeRemainingColumn())
 
 
 @contextlib.contextmanager
 def progress_bars() -> Iterator[Callable[[str, int], Callable[[int], None]]]:
     """A factory of progress bars: ``factory(label, total)`` returns an ``advance(n)`` callback."""
-    columns = (TextColumn("{task.description:<16}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-               TextColumn("eta"), TimeRemainingColumn())
-    with Progress(*columns, console=console, transient=False) as bars:
+    with Progress(*_columns(), console=console, transient=False) as bars:
         def factory(label: str, total: int) -> Callable[[int], None]:
             if total <= 0:
                 return lambda _n: None
@@ -83,9 +164,7 @@ def progress_bars() -> Iterator[Callable[[str, int], Callable[[int], None]]]:
 @contextlib.contextmanager
 def stage_progress() -> Iterator[Callable[[str, int, int], None]]:
     """Progress bars driven by ``progress(stage, done, total)`` calls (one bar per stage)."""
-    columns = (TextColumn("{task.description:<16}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-               TextColumn("eta"), TimeRemainingColumn())
-    with Progress(*columns, console=console) as bars:
+    with Progress(*_columns(), console=console) as bars:
         tasks: dict[str, int] = {}
 
         def update(stage: str, done: int, total: int) -> None:
@@ -107,7 +186,8 @@ def print_report(report) -> None:
                 table.add_row(protocol, stage, *[f"{r.recalls[k]:.2f}" for k in report.ks], f"{r.mean_recall:.2f}")
             if direction == "text_to_image" and protocol in report.ceiling:
                 c = report.ceiling[protocol]
-                table.add_row(protocol, "[dim]max. achievable[/dim]", *[f"[dim]{c.get(f'R@{k}', 0):.2f}[/dim]" for k in report.ks], "")
+                table.add_row(protocol, Text("max. achievable", "dim"),
+                              *[Text(f"{c.get(f'R@{k}', 0):.2f}", "dim") for k in report.ks], "")
         out.print(table)
 
 
@@ -116,7 +196,7 @@ def check_range(value: float | None, flag: str, low: float | None = None, high: 
     """Refuse a numeric flag outside [low, high] (None: unbounded; a None value is not checked).
 
     Example:
-        >>> check_range(10, "--show", low=1)
+        >>> check_range(10, "-k", low=1)
     """
     if value is None:
         return
@@ -129,10 +209,10 @@ def check_range(value: float | None, flag: str, low: float | None = None, high: 
 
 
 def check_query_text(text: str, what: str = "query") -> str:
-    """Refuse an empty or blank query (the server answers 422 for it); returns the text unchanged."""
+    """Refuse an empty or blank query or one that is not valid text (a lone surrogate); returns the text."""
     if not text.strip():
         raise DataError(f"{what} {text!r} is empty: give the words to search for")
-    return text
+    return check_text(text, what)
 
 
 def _first_existing(path: Path) -> Path:
@@ -183,17 +263,15 @@ def check_output_dir(path: Path, flag: str) -> Path:
     return path
 
 
-def cache_dir_source(flag_value: Path | None, config: Path | None) -> str:
-    """Where the cache folder came from, for messages: the flag, the config file, CGRS_CACHE_DIR or the default."""
-    from ..io import load_toml
+def write_output(path: Path, text: str, flag: str) -> None:
+    """Write a command's output file all or nothing (``cgrs.io.atomic_write``); a full disk or another
+    write error is one line naming the file."""
+    from ..io import atomic_write
 
-    if flag_value is not None:
-        return "--cache-dir"
-    if config is not None and "cache_dir" in dict(load_toml(config).get("pipeline", load_toml(config))):
-        return f"cache_dir of {config}"
-    if os.environ.get("CGRS_CACHE_DIR", "").strip():
-        return "CGRS_CACHE_DIR"
-    return "the default cache folder"
+    try:
+        atomic_write(path, text)
+    except OSError as exc:
+        raise DataError(f"{flag}: {exc.strerror or exc} writing {path}") from None
 
 
 def check_cache_dir(path: Path, source: str = "--cache-dir", writable: bool = True) -> bool:
@@ -213,7 +291,7 @@ def check_cache_dir(path: Path, source: str = "--cache-dir", writable: bool = Tr
     if not path.exists():
         _check_writable_folder(path, source, path)
         console.print(f"cgrs: created the cache folder {path} (embeddings and captions; "
-                      "--cache-dir or CGRS_CACHE_DIR puts it elsewhere)", highlight=False, soft_wrap=True)
+                      "--cache-dir or CGRS_CACHE_DIR puts it elsewhere)")
         return True
     try:
         _check_writable_folder(path, source, path)
@@ -223,5 +301,12 @@ def check_cache_dir(path: Path, source: str = "--cache-dir", writable: bool = Tr
             raise
     if not os.access(path, os.R_OK | os.X_OK):
         raise DataError(f"{source} {path}: cannot read the folder; pick a readable cache")
-    console.print(f"cgrs: the cache {path} is read-only: using what it holds, storing nothing", highlight=False, soft_wrap=True)
+    console.print(f"cgrs: the cache {path} is read-only: using what it holds, storing nothing")
     return False
+
+
+# single flag types, for commands that list their flags one by one
+DataOpt, SplitOpt, QueriesOpt, ImageRootOpt = (DATA_FLAGS[n] for n in ("data", "split", "queries", "image_root"))
+EncoderOpt, CaptionerOpt, PromptOpt, TopKOpt, ExecutorOpt, RescorerOpt, TextEncoderOpt, PoolingOpt = (
+    PIPELINE_FLAGS[n] for n in ("encoder", "captioner", "prompt", "top_k", "executor", "rescorer", "text_encoder",
+                                "caption_pooling"))

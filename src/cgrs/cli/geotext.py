@@ -16,25 +16,7 @@ from ..errors import DataError
 from ..pipeline import Pipeline
 from ..submit import TOP_K, check_submission_inputs, make_submission, validate_submission
 from .app import app
-from .common import (
-    AlphaOpt,
-    CacheOpt,
-    CaptionerOpt,
-    ConfigOpt,
-    DeviceOpt,
-    EncoderOpt,
-    IndexOpt,
-    KItmOpt,
-    NormOpt,
-    PromptOpt,
-    RescorerOpt,
-    TextEncoderOpt,
-    TopKOpt,
-    build_config,
-    check_output_dir,
-    out,
-    progress_bars,
-)
+from .common import check_output_dir, open_pipeline, out, pipeline_flags, progress_bars
 
 StageOpt = Annotated[str, typer.Option("--stage", help="final: caption-reranked; coarse: stage 1 (plus the rescorer if set)")]
 
@@ -63,22 +45,17 @@ def rank_queries(pipe: Pipeline, data: Path, queries: Path, stage: str = "final"
 
 
 @app.command()
-def submit(data: Annotated[Path, typer.Option("--data", "-d", help="Track 4 image folder (image_<hex>.jpeg)")],
+@pipeline_flags
+def submit(flags: dict, data: Annotated[Path, typer.Option("--data", "-d", help="Track 4 image folder (image_<hex>.jpeg)")],
            queries: Annotated[Path, typer.Option("--queries", help="queries file: q_00001<TAB>text per line")],
            output: Annotated[Path, typer.Option("--output", "-o", help="folder for submission.txt and submission.zip")] = Path("submission"),
-           stage: StageOpt = "final", config: ConfigOpt = None, encoder: EncoderOpt = None, index: IndexOpt = None,
-           rescorer: RescorerOpt = None, k_itm: KItmOpt = None, captioner: CaptionerOpt = None,
-           prompt: PromptOpt = None, text_encoder: TextEncoderOpt = None, top_k: TopKOpt = None,
-           alpha: AlphaOpt = None, normalization: NormOpt = None, cache_dir: CacheOpt = None,
-           device: DeviceOpt = None) -> None:
+           stage: StageOpt = "final") -> None:
     """Rank the gallery for every query and write the validated submission.txt and submission.zip."""
     check_output_dir(output, "--output")
     listed = read_image_folder(data, queries)  # names and query ids checked before any model loads
     check_submission_inputs([q.query_id for q in listed.queries], [Path(i.image_id).name for i in listed.images],
                             TOP_K, queries, data)
-    pipe = Pipeline(build_config(config, cache="read", encoder=encoder, index=index, rescorer=rescorer, k_itm=k_itm,
-                                 captioner=captioner, prompt=prompt, text_encoder=text_encoder, top_k=top_k,
-                                 alpha=alpha, normalization=normalization, cache_dir=cache_dir, device=device))
+    pipe = open_pipeline(flags)
     if stage == "final" and pipe.config.top_k < TOP_K:
         raise DataError(f"--top-k {pipe.config.top_k}: the reranked list must hold the {TOP_K} images of a line")
     with progress_bars() as bars:

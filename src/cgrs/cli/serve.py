@@ -8,44 +8,16 @@ from typing import Annotated
 import typer
 
 from ..errors import DataError
-from ..pipeline import Pipeline
 from .app import app
-from .common import (
-    AlphaOpt,
-    CacheOpt,
-    CaptionerOpt,
-    ConfigOpt,
-    DataOpt,
-    DeviceOpt,
-    EncoderOpt,
-    ImageRootOpt,
-    IndexOpt,
-    KItmOpt,
-    NormOpt,
-    PoolingOpt,
-    PromptOpt,
-    QueriesOpt,
-    RescorerOpt,
-    SplitOpt,
-    TextEncoderOpt,
-    TopKOpt,
-    build_config,
-    check_range,
-    console,
-    load_dataset,
-    progress_bars,
-)
+from .common import check_range, console, data_flags, load_dataset, open_pipeline, pipeline_flags, progress_bars
 
 LOG_LEVELS = ("critical", "error", "warning", "info", "debug", "trace")  # uvicorn's
 
 
 @app.command()
-def serve(config: ConfigOpt = None, data: DataOpt = None, split: SplitOpt = None, queries: QueriesOpt = None,
-          image_root: ImageRootOpt = None, encoder: EncoderOpt = None, index: IndexOpt = None,
-          rescorer: RescorerOpt = None, k_itm: KItmOpt = None, captioner: CaptionerOpt = None,
-          prompt: PromptOpt = None, text_encoder: TextEncoderOpt = None, top_k: TopKOpt = None,
-          alpha: AlphaOpt = None, normalization: NormOpt = None, caption_pooling: PoolingOpt = None,
-          cache_dir: CacheOpt = None, device: DeviceOpt = None,
+@pipeline_flags
+@data_flags
+def serve(flags: dict, data: dict,
           host: Annotated[str, typer.Option("--host", help="interface to listen on (0.0.0.0 for every interface)")] = "127.0.0.1",
           port: Annotated[int, typer.Option("--port", "-p", help="TCP port")] = 8000,
           max_k: Annotated[int, typer.Option("--max-k", help="largest k /api/search accepts")] = 100,
@@ -64,11 +36,8 @@ def serve(config: ConfigOpt = None, data: DataOpt = None, split: SplitOpt = None
     if log_level not in LOG_LEVELS:
         raise DataError(f"--log-level {log_level!r}: use one of {', '.join(LOG_LEVELS)}")
     started = time.perf_counter()
-    pipe = Pipeline(build_config(config, cache="read", encoder=encoder, index=index, rescorer=rescorer, k_itm=k_itm,
-                                 captioner=captioner, prompt=prompt, text_encoder=text_encoder, top_k=top_k,
-                                 alpha=alpha, normalization=normalization, caption_pooling=caption_pooling,
-                                 cache_dir=cache_dir, device=device))
-    dataset = load_dataset(data, split, queries, image_root)
+    pipe = open_pipeline(flags)
+    dataset = load_dataset(data)
     limits = ServiceLimits(max_k=max_k, max_query_chars=max_query_chars)
     with progress_bars() as bars:
         gallery = pipe.build_index(dataset.images, bars("embed gallery", pipe.pending_embeddings(dataset.images)))

@@ -12,9 +12,9 @@ from typing import Annotated, Any, Callable, Optional
 import typer
 
 from ..io import load_toml
-from ..registry import Registry, dataclass_options, parse_key_values, validate_options
+from ..registry import Registry, dataclass_options, validate_options
 from .app import app
-from .common import console, out, stage_progress
+from .common import console, out, parse_set, stage_progress
 
 Trainer = tuple[type, Callable[..., dict]]  # (config dataclass, train(config, progress=fn(stage, done, total)))
 TRAINERS: Registry[Trainer] = Registry("trainer")
@@ -47,32 +47,26 @@ def train(model: Annotated[str, typer.Option("--model", "-m", help="lite | geote
           data: Annotated[Optional[Path], typer.Option("--data", "-d", help="training data (lite: captions JSONL or folder; geotext: train.json)")] = None,
           output: Annotated[Optional[Path], typer.Option("--output", "-o", help="model folder to write")] = None,
           config: Annotated[Optional[Path], typer.Option("--config", "-c", help="TOML with a \\[train] (or \\[train.<model>]) table of trainer fields")] = None,
-          epochs: Annotated[Optional[int], typer.Option("--epochs")] = None,
-          lr: Annotated[Optional[float], typer.Option("--lr")] = None,
-          batch_size: Annotated[Optional[int], typer.Option("--batch-size")] = None,
-          seed: Annotated[Optional[int], typer.Option("--seed")] = None,
+          epochs: Annotated[Optional[int], typer.Option("--epochs", help="passes over the training data (default: the trainer's)")] = None,
+          lr: Annotated[Optional[float], typer.Option("--lr", help="peak learning rate (default: the trainer's)")] = None,
+          batch_size: Annotated[Optional[int], typer.Option("--batch-size", help="examples per step (default: the trainer's)")] = None,
+          seed: Annotated[Optional[int], typer.Option("--seed", help="random seed (default 0)")] = None,
           cache_dir: Annotated[Optional[Path], typer.Option("--cache-dir", help="feature cache (lite)")] = None,
-          device: Annotated[Optional[str], typer.Option("--device")] = None,
-          set_: Annotated[Optional[list[str]], typer.Option("--set", help="any other trainer field: --set name=value (a JSON value, else text; checked against the trainer's fields)")] = None) -> None:
-    """Train a stage-1 model; writes the weights and a model card with the command, data and val numbers."""
-    config_cls, run = TRAINERS.create(model, source={"*": "flag --model"})
+          device: Annotated[Optional[str], typer.Option("--device", help="cpu | cuda | cuda:<n> (default: cuda when available)")] = None,
+          set_: Annotated[Optional[list[str]], typer.Option("--set", help="any other trainer field: --set name=value (a TOML value, else text; checked against the trainer's fields)")] = None) -> None:
+    """Train a stage-1 model; writes the weights and a model card with the command, data and val numbers.
+    Use the result with `--encoder lite:<output folder>` (lite) or `--encoder geotext:<checkpoint>` (geotext)."""
+    config_cls, run = TRAINERS.create(model, source="--model")
+    options, owner = dataclass_options(config_cls), f"trainer {model!r}"
     values = _config_values(config, model)
-    sources = {key: f"config file {config}" for key in values}
+    if config is not None:  # the file alone first, so that its errors name it
+        validate_options(options, values, owner, f"config file {config}")
     flags = {"data": data, "output": output, "epochs": epochs, "lr": lr, "batch_size": batch_size, "seed": seed,
-             "cache_dir": cache_dir, "device": device}
-    for key, value in flags.items():
-        if value is not None:
-            values[key], sources[key] = value, f"flag --{key.replace('_', '-')}"
-    for key, raw in parse_key_values(set_, flag="--set").items():
-        try:
-            values[key] = json.loads(raw)
-        except json.JSONDecodeError:
-            values[key] = raw
-        sources[key] = "flag --set"
-    fields = {f.name for f in dataclasses.fields(config_cls)}
-    if "command" in fields:
+             "cache_dir": cache_dir, "device": device, **parse_set(set_)}
+    values.update({key: value for key, value in flags.items() if value is not None})
+    if "command" in {f.name for f in dataclasses.fields(config_cls)}:
         values.setdefault("command", "cgrs " + " ".join(shlex.quote(a) for a in sys.argv[1:]))
-    checked = validate_options(dataclass_options(config_cls), values, f"trainer {model!r}", sources)
+    checked = validate_options(options, values, owner, "flags")
     cfg = config_cls(**checked.model_dump(exclude_unset=True, by_alias=True))
     with stage_progress() as progress:
         result = run(cfg, progress=progress)

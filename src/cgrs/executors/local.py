@@ -10,9 +10,10 @@ from .base import EXECUTORS, Executor, Progress
 from .ray_executor import RayOptions
 
 if TYPE_CHECKING:
-    from ..captioners import CaptionRunReport
+    from ..captioners import Captioner, CaptionRunReport, CaptionStore
     from ..data.dataset import GalleryImage
-    from ..pipeline.core import Pipeline
+    from ..index import EmbeddingStore
+    from ..pipeline.config import PipelineConfig
 
 
 class LocalOptions(RayOptions):
@@ -32,22 +33,26 @@ class LocalExecutor(Executor):
     def __init__(self, **_ignored) -> None:
         pass
 
-    def embed(self, pipeline: Pipeline, images: Sequence[GalleryImage], progress: Progress | None = None) -> int:
+    def embed(self, config: PipelineConfig, encoder, store: EmbeddingStore, images: Sequence[GalleryImage],
+              progress: Progress | None = None) -> int:
         """Embed the images the store lacks; batch i+1 is decoded (and, for an encoder with
         ``prepare_images``, resized and scaled) in background threads while batch i is encoded."""
         from ..data.loader import load_images, prefetch
 
         keys = [image.key for image in images]
-        store, encoder, size = pipeline.embedding_store, pipeline.encoder, pipeline.config.image_batch_size
+        size = config.image_batch_size
         todo = store.pending_positions(keys)   # what fill() will ask for, in its order and batches
+        if not todo:
+            return 0
+        encoder = encoder()
         expected = iter([todo[start:start + size] for start in range(0, len(todo), size)])
         loaded = prefetch([[images[i] for i in todo[start:start + size]] for start in range(0, len(todo), size)],
-                          getattr(encoder, "prepare_images", None), pipeline.config.workers)
+                          getattr(encoder, "prepare_images", None), config.workers)
 
         def compute(positions: list[int]) -> np.ndarray:
             pixels = next(loaded, None)
             if list(positions) != next(expected, None):   # fill() asked for another batch: decode that one
-                pixels = load_images([images[i] for i in positions], pipeline.config.workers)
+                pixels = load_images([images[i] for i in positions], config.workers)
             return encoder.encode_images(pixels)
 
         try:
@@ -55,8 +60,8 @@ class LocalExecutor(Executor):
         finally:
             loaded.close()
 
-    def caption(self, pipeline: Pipeline, images: Sequence[GalleryImage],
+    def caption(self, config: PipelineConfig, captioner: Captioner, store: CaptionStore, images: Sequence[GalleryImage],
                 progress: Progress | None = None) -> CaptionRunReport:
         from ..captioners import run_captioner
 
-        return run_captioner(pipeline.captioner, images, pipeline.caption_store, progress)
+        return run_captioner(captioner, images, store, progress)

@@ -39,7 +39,6 @@ if TYPE_CHECKING:
     from ..captioners import CaptionRunReport
     from ..data.dataset import GalleryImage
     from ..pipeline.config import PipelineConfig
-    from ..pipeline.core import Pipeline
 
 log = logging.getLogger(__name__)
 
@@ -305,23 +304,23 @@ class RayExecutor(Executor):
             raise
 
     @staticmethod
-    def _config(pipeline: Pipeline, **updates: Any) -> PipelineConfig:
-        """The driver's config for the workers (pickled by Ray: the executors never import the pipeline)."""
-        return pipeline.config.model_copy(update={"executor": "local", "executor_options": {}, **updates})
+    def _config(config: PipelineConfig, **updates: Any) -> PipelineConfig:
+        """The driver's config for the workers (pickled by Ray)."""
+        return config.model_copy(update={"executor": "local", "executor_options": {}, **updates})
 
     # stages ---------------------------------------------------------------------------------------------
-    def embed(self, pipeline: Pipeline, images: Sequence[GalleryImage], progress: Progress | None = None) -> int:
+    def embed(self, config: PipelineConfig, encoder, store, images: Sequence[GalleryImage],
+              progress: Progress | None = None) -> int:
         keys = [image.key for image in images]
-        store = pipeline.embedding_store
         todo = store.pending_positions(keys)
         if not todo:
             return 0
         rows = [{"key": keys[i], "image_id": images[i].image_id, "path": str(Path(images[i].path).resolve())} for i in todo]
-        batch_size = self.options.batch_size or pipeline.config.image_batch_size
+        batch_size = self.options.batch_size or config.image_batch_size
         expected = store.encoder_id
         seen: set[str] = set()   # a retried or duplicated batch is dropped here (and by the store)
         with store.writer(self.options.shard_rows, self.options.flush_s) as writer:
-            for out in self._run(EmbedWorker, self._config(pipeline), rows, batch_size):
+            for out in self._run(EmbedWorker, self._config(config), rows, batch_size):
                 failed = [e for e in out["error"].tolist() if e]
                 if failed:
                     _raise_worker_error(str(failed[0]))
@@ -337,13 +336,11 @@ class RayExecutor(Executor):
                     progress(len(fresh))
         return len(todo)
 
-    def caption(self, pipeline: Pipeline, images: Sequence[GalleryImage],
+    def caption(self, config: PipelineConfig, captioner, store, images: Sequence[GalleryImage],
                 progress: Progress | None = None) -> CaptionRunReport:
         from ..captioners.base import CaptionOutcome
         from ..captioners.runner import CaptionRunReport, jobs_for, pending_jobs
 
-        captioner = pipeline.captioner
-        store = pipeline.caption_store
         jobs = jobs_for(images)
         todo = pending_jobs(captioner, jobs, store)
         report = CaptionRunReport(requested=len(jobs), cached=len(jobs) - len(todo))
@@ -354,7 +351,7 @@ class RayExecutor(Executor):
         rows = [{"key": j.key, "image_id": j.image_id, "path": str(Path(j.path).resolve())} for j in todo]
         batch_size = self.options.batch_size or max(1, captioner.batch_size)
         # The driver's resolved prompt travels as text: a prompt @file need not exist on the workers.
-        config = self._config(pipeline, prompt=captioner.prompt if pipeline.config.prompt is not None else None)
+        config = self._config(config, prompt=captioner.prompt if config.prompt is not None else None)
         expected = f"{captioner.id}\t{captioner.prompt_hash}"
         seen: set[str] = set()   # a retried or duplicated batch is dropped here (and by the store's key)
         for out in self._run(CaptionWorker, config, rows, batch_size):

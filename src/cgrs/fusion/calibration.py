@@ -1,20 +1,21 @@
-"""Calibrated fusion: alpha and the coarse-score normalisation fitted per (encoder, captioner,
-sentence encoder) triple by k-fold cross-validation, stored with the captioner, used as its default.
+"""Calibrated fusion: alpha and the coarse-score normalisation fitted per (encoder, captioner, sentence
+encoder) triple by k-fold cross-validation (``fit``), stored in a calibration file (``write_calibration``),
+and used as the triple's default (``resolve_fusion``).
 
 The paper's alpha = 0.3 was chosen for GPT-4o captions. Another captioner (caption transfer, a small
-local VLM) is weaker or stronger, and the right weight of its caption score differs: at 0.3 the
-embedded default's reranking lowers recall. ``calibrate`` fits the weight on data the evaluation
-never sees (the train split, in folds); ``resolve_fusion`` is what every command uses to pick it:
+local VLM) is weaker or stronger, and the right weight of its caption score differs. ``resolve_fusion``
+is what every command uses to pick it:
 
-1. an explicit ``--alpha`` or config ``alpha`` always wins (source ``--alpha/config``);
-2. else the calibration of the triple, read from ``calibration.json`` beside the captioner's
-   reference set (caption transfer) or in the cache folder (any captioner; source ``calibrated: <file>``);
-3. else the paper's 0.3 (source ``paper default 0.3 (uncalibrated captioner)``).
+1. an explicit alpha (flag, config, request, argument) always wins, with the configured normalisation;
+2. else the calibration of the triple, from ``config.calibration`` when set, else from the cache folder's
+   ``calibration.json`` (``cgrs calibrate`` writes there), else beside the captioner's reference set
+   (the shipped calibration of caption transfer);
+3. else the paper's 0.3.
 
 Cross-validation for caption transfer (``retrieval``): the reference set *is* the train split, so each
 fold's held-out images are taken out of it (``RetrievalCaptioner(exclude=...)``): no held-out image ever
-receives its own captions or those of another held-out image. Those captions are stored under a
-captioner id that names the exclusion, never mixed with the normal ones.
+receives its own captions or those of another held-out image. The folds are prepared by
+``cgrs.pipeline.evaluate.calibrate``; this module only fits, stores and resolves.
 
 Objective: the mean of R@1, R@5 and R@10, text-to-image, ``strict`` protocol (only the query's own image
 counts), averaged over the folds; the per-fold numbers are kept in the file.
@@ -22,39 +23,32 @@ counts), averaged over the folds; the per-fold numbers are kept in the file.
 
 from __future__ import annotations
 
+import datetime as _dt
 import functools
 import json
-from dataclasses import asdict, dataclass
+import math
+from collections import defaultdict
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
 
-from ..encoders.lite import without_precision
-from ..errors import DataError
+import numpy as np
 
-PAPER_ALPHA = 0.3
+from ..errors import DataError
+from ..io import atomic_write
+from ..metrics import recall_at_k
+from . import NORMALIZATIONS, PAPER_ALPHA, Candidates, FusionSettings, rank_candidates
+
 CALIBRATION_FILE = "calibration.json"
-NORMALIZATIONS = ("none", "minmax", "zscore")
 DEFAULT_ALPHAS = tuple(round(i * 0.05, 2) for i in range(21))
 OBJECTIVE = "mean of R@1/5/10, text-to-image, strict protocol, mean over folds"
 FORMAT = 1
 _CARD_START, _CARD_END = "<!-- calibration:start -->", "<!-- calibration:end -->"
 
 
-@dataclass(frozen=True)
-class FusionSettings:
-    """The fusion a command uses, and where it came from (printed by ``cgrs demo`` and ``evaluate``)."""
-
-    alpha: float
-    normalization: str       # none | minmax | zscore | auto (auto: resolved per candidate list by the ranking core)
-    source: str              # "--alpha/config" | "calibrated: <file>" | "paper default 0.3 (uncalibrated captioner)"
-
-    def describe(self) -> str:
-        return f"alpha {self.alpha:g}, coarse normalisation {self.normalization!r} ({self.source})"
-
-
 @dataclass
 class CalibrationSettings:
-    """How ``calibrate`` fits: the folds, the alpha grid and the normalisations tried."""
+    """How ``fit`` fits: the folds, the alpha grid and the normalisations tried."""
 
     folds: int = 8                       # UCM train: 8 folds of 210 images, the size of the val gallery
     alphas: tuple[float, ...] = DEFAULT_ALPHAS
@@ -88,37 +82,148 @@ class CalibrationResult:
         return asdict(self)
 
 
+@dataclass
+class Fold:
+    """One prepared fold: its text-to-image candidates (caption scores set, as deep as the largest K), the
+    coarse rows (the stage-1 ranking) and the relevant rows of each query per protocol."""
+
+    candidates: Candidates
+    deep_rows: np.ndarray
+    relevant: dict[str, list[list[int]]]
+    images: int
+    captioner: str
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+# -- folds -------------------------------------------------------------------------------------------------
+def image_class(image_id: str) -> str:
+    """The class an image id names by its prefix (UCM: ``harbor12`` -> ``harbor``)."""
+    return image_id.rstrip("0123456789_-") or image_id
+
+
+def assign_folds(image_ids: Sequence[str], folds: int, seed: int = 0) -> list[list[str]]:
+    """Image ids dealt into ``folds`` folds, stratified by the id's class prefix (so each fold has the
+    class mix of the split, as the val split does); deterministic for a seed."""
+    if folds < 2:
+        raise DataError(f"--folds must be at least 2, got {folds}")
+    if len(image_ids) < folds:
+        raise DataError(f"--folds {folds} is more than the {len(image_ids)} images of the split")
+    rng = np.random.default_rng(seed)
+    by_class: dict[str, list[str]] = defaultdict(list)
+    for image_id in sorted(image_ids):
+        by_class[image_class(image_id)].append(image_id)
+    out: list[list[str]] = [[] for _ in range(folds)]
+    turn = 0
+    for cls in sorted(by_class):
+        members = by_class[cls]
+        for i in rng.permutation(len(members)):
+            out[turn % folds].append(members[int(i)])
+            turn += 1
+    return out
+
+
+def restrict(dataset, image_ids: Sequence[str], name: str):
+    """The sub-dataset of these gallery images and the queries written for them (relevance cut to them)."""
+    from ..data.dataset import Dataset
+
+    keep = set(image_ids)
+    if any(q.source_image is None for q in dataset.queries):
+        raise DataError(f"dataset {dataset.name!r}: calibration needs queries written for gallery images "
+                        "(a captions JSONL split)")
+    picks = [i for i, q in enumerate(dataset.queries) if q.source_image in keep]
+    return Dataset(name, [image for image in dataset.images if image.image_id in keep], [dataset.queries[i] for i in picks],
+                   {p: [sets[i] & keep for i in picks] for p, sets in dataset.relevance.items()}, dataset.default_protocol)
+
+
+# -- fitting -----------------------------------------------------------------------------------------------
+def _recalls(fold: Fold, alpha: float, normalization: str, ks: Sequence[int]) -> dict[str, dict[str, dict[str, float]]]:
+    """{stage: {protocol: {R@K: ..}}} of the coarse and the fused ranking of one fold."""
+    fused = rank_candidates(fold.candidates, alpha, normalization).rows
+    out: dict[str, dict[str, dict[str, float]]] = {"coarse": {}, "reranked": {}}
+    for protocol, relevant in fold.relevant.items():
+        for stage, rows in (("coarse", fold.deep_rows), ("reranked", fused)):
+            result = recall_at_k(rows, relevant, ks)
+            out[stage][protocol] = {f"R@{k}": round(float(result.recalls[k]), 4) for k in ks}
+    return out
+
+
+def _objective(recalls: dict[str, float]) -> float:
+    return float(np.mean(list(recalls.values())))
+
+
+def fit(folds: Sequence[Fold], settings: CalibrationSettings, key: dict[str, Any], data: str,
+        paper_normalization: str = "auto") -> CalibrationResult:
+    """Choose alpha and normalisation by the mean objective over ``folds`` (ties: the earlier normalisation
+    of ``settings.normalizations``, then the smaller alpha).
+
+    Args:
+        folds: the prepared folds (``cgrs.pipeline.evaluate.calibrate`` makes them).
+        settings: alpha grid, normalisations, Ks, protocol.
+        key: what the calibration is valid for (``calibration_key``).
+        data: ``<dataset>:<split>``, for the record.
+        paper_normalization: the normalisation the paper's alpha is reported with.
+    Returns:
+        the ``CalibrationResult`` (write it with ``write_calibration``).
+    """
+    alphas, ks, protocol = [float(a) for a in settings.alphas], tuple(settings.ks), settings.protocol
+    grid = {n: np.array([[_objective(_recalls(f, a, n, ks)["reranked"][protocol]) for a in alphas] for f in folds])
+            for n in settings.normalizations}
+    means = {n: grid[n].mean(axis=0) for n in settings.normalizations}
+    best_norm = max(settings.normalizations, key=lambda n: (means[n].max(), -settings.normalizations.index(n)))
+    best_j = int(np.argmax(means[best_norm]))
+    alpha = alphas[best_j]
+    records, objectives = [], defaultdict(list)
+    for f, fold in enumerate(folds):
+        chosen, paper = _recalls(fold, alpha, best_norm, ks), _recalls(fold, PAPER_ALPHA, paper_normalization, ks)
+        record = {"fold": f + 1, "images": fold.images, "queries": len(fold.candidates), "captioner": fold.captioner,
+                  "coarse": chosen["coarse"], "chosen": chosen["reranked"], "paper_alpha": paper["reranked"]}
+        records.append(record)
+        for stage in ("coarse", "chosen", "paper_alpha"):
+            objectives[stage].append(_objective(record[stage][protocol]))
+
+    def stats(values: list[float]) -> dict[str, float]:
+        arr = np.asarray(values, dtype=float)
+        se = float(arr.std(ddof=1) / math.sqrt(len(arr))) if len(arr) > 1 else 0.0
+        return {"mean": round(float(arr.mean()), 4), "se_over_folds": round(se, 4)}
+
+    diff = (lambda a, b: stats([x - y for x, y in zip(objectives[a], objectives[b])]))
+    summary = {
+        "objective": OBJECTIVE, **{stage: stats(values) for stage, values in objectives.items()},
+        "chosen_minus_coarse": diff("chosen", "coarse"), "chosen_minus_paper_alpha": diff("chosen", "paper_alpha"),
+        "mean_recall": {stage: {p: {f"R@{k}": round(float(np.mean([r[stage][p][f"R@{k}"] for r in records])), 4)
+                                    for k in ks} for p in records[0][stage]}
+                        for stage in ("coarse", "chosen", "paper_alpha")},
+    }
+    name, _, split = data.rpartition(":")
+    return CalibrationResult(
+        key=key, alpha=alpha, normalization=best_norm, objective=round(float(means[best_norm][best_j]), 4),
+        by_normalization={n: {"alpha": alphas[int(np.argmax(means[n]))], "objective": round(float(means[n].max()), 4)}
+                          for n in settings.normalizations},
+        grid={n: [round(float(v), 4) for v in means[n]] for n in settings.normalizations}, alphas=alphas,
+        folds=records, summary=summary, data=name or data, split=split if name else "all",
+        settings={**asdict(settings), "held_out_from_reference": any(f.extra.get("held_out") for f in folds)},
+        created=_dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"))
+
+
 # -- resolving the fusion a command uses ---------------------------------------------------------------
-def calibration_key(config, captioner, encoder_id: str, text_encoder_id: str) -> dict[str, Any]:
-    """What a calibration is valid for: the triple's ids plus the settings that change the fused lists. The
-    encoder id drops its compute-precision tag: the precision ``auto`` picks depends on the CPU, and the
-    reduced-precision embeddings stay within cosine 0.999 of fp32, so a calibration holds for each."""
-    captioner_id = captioner if isinstance(captioner, str) else captioner.id
+def calibration_key(config, captioner, encoder, text_encoder_id: str) -> dict[str, Any]:
+    """What a calibration is valid for: the triple's model ids plus the settings that change the fused lists.
+    ``encoder``: the stage-1 encoder (its ``model_id`` names the weights, not the compute precision, which
+    ``auto`` picks per CPU) or that id."""
     prompt_hash = None if isinstance(captioner, str) else getattr(captioner, "prompt_hash", None)
-    return {"encoder": without_precision(encoder_id), "captioner": _base_captioner_id(captioner_id), "text_encoder": text_encoder_id,
-            "rescorer": config.rescorer, "top_k": int(config.top_k), "caption_pooling": config.caption_pooling,
-            "prompt_hash": prompt_hash}
-
-
-def _base_captioner_id(captioner_id: str) -> str:
-    """A retrieval captioner id without its held-out exclusion (``-excl<n>-<hash>``)."""
-    head, sep, tail = captioner_id.rpartition("-excl")
-    return head if sep and "@ref-" in head else captioner_id
+    return {"encoder": getattr(encoder, "model_id", encoder), "captioner": getattr(captioner, "id", captioner),
+            "text_encoder": text_encoder_id, "rescorer": config.rescorer, "top_k": int(config.top_k),
+            "caption_pooling": config.caption_pooling, "prompt_hash": prompt_hash}
 
 
 def calibration_files(config, captioner) -> list[Path]:
-    """Where a calibration of this captioner may live: beside its reference set, then in the cache folder."""
-    files = []
+    """Where a calibration of this captioner is looked up, first match wins: ``config.calibration`` alone
+    when set; else the cache folder's file, then the one beside the captioner's reference set."""
+    if getattr(config, "calibration", None) is not None:
+        return [Path(config.calibration)]
+    files = [Path(config.cache_dir) / CALIBRATION_FILE]
     folder = getattr(getattr(captioner, "reference", None), "folder", None)
-    if folder is not None:
-        files.append(Path(folder) / CALIBRATION_FILE)
-    files.append(Path(config.cache_dir) / CALIBRATION_FILE)
-    return files
-
-
-def default_calibration_path(config, captioner) -> Path:
-    """Where ``cgrs calibrate`` writes: the reference folder for caption transfer, else the cache folder."""
-    return calibration_files(config, captioner)[0]
+    return files + ([Path(folder) / CALIBRATION_FILE] if folder is not None else [])
 
 
 def load_calibrations(path: str | Path) -> list[dict[str, Any]]:
@@ -139,61 +244,53 @@ def _parse(file: str, _mtime_ns: int, _size: int) -> tuple[dict[str, Any], ...]:
     path = Path(file)
     try:
         doc = json.loads(path.read_text(encoding="utf-8"))
-    except json.JSONDecodeError as exc:
-        raise DataError(f"{path}: invalid JSON in the calibration file ({exc.msg} at line {exc.lineno}); "
-                        "rerun `cgrs calibrate` or delete the file") from exc
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise DataError(f"{path}: not a calibration file ({exc}); rerun `cgrs calibrate` or delete the file") from exc
     entries = doc.get("entries") if isinstance(doc, dict) else None
     if not isinstance(entries, list) or not all(isinstance(e, dict) and isinstance(e.get("key"), dict) for e in entries):
         raise DataError(f"{path}: field 'entries' must be a list of calibrations with a 'key'; rerun `cgrs calibrate`")
     return tuple(entries)
 
 
-def _matching(entries: list[dict[str, Any]], key: dict[str, Any]) -> dict[str, Any] | None:
-    for entry in entries:
-        if entry["key"] == key:
-            return entry
-    return None
-
-
-def resolve_fusion(config, captioner, encoder_id: str, text_encoder_id: str) -> FusionSettings:
-    """The alpha and normalisation to fuse with, and their source.
+def resolve_fusion(config, captioner, encoder, text_encoder_id: str, alpha: float | None = None) -> FusionSettings:
+    """The alpha and normalisation to fuse with, and where they came from.
 
     Args:
-        config: the ``PipelineConfig`` (``alpha`` None means: calibrated, else the paper's 0.3).
+        config: the ``PipelineConfig`` (its ``alpha``, ``normalization``, ``calibration``, ``cache_dir``).
         captioner: the ``Captioner`` (its id, prompt hash and reference folder), or its id.
-        encoder_id, text_encoder_id: ids of the stage-1 encoder and the sentence encoder.
+        encoder: the stage-1 encoder (or its model id); text_encoder_id: the sentence encoder's id.
+        alpha: an explicit alpha (a call's or a request's); None: ``config.alpha``, else calibrated.
 
     Returns:
-        ``FusionSettings(alpha, normalization, source)``; ``normalization`` may be ``auto``, which the ranking
-        core resolves per candidate list (min-max for rescored candidates, none for cosines).
+        ``FusionSettings``: an explicit alpha comes with ``config.normalization``; a calibrated alpha with the
+        normalisation it was fitted with (or, for a configured normalisation other than ``auto``, the best
+        alpha of that one); else the paper's 0.3. ``auto`` is resolved per candidate list by the ranking core.
 
     Example:
         >>> from cgrs.pipeline import PipelineConfig
         >>> resolve_fusion(PipelineConfig(alpha=0.5), "openai:gpt-4o", "lite:x", "minilm:y").source
-        '--alpha/config'
+        'set explicitly'
     """
-    if config.alpha is not None:
-        return FusionSettings(float(config.alpha), config.normalization, "--alpha/config")
-    key = calibration_key(config, captioner, encoder_id, text_encoder_id)
-    unmatched = []
+    alpha = config.alpha if alpha is None else alpha
+    if alpha is not None:
+        return FusionSettings(float(alpha), config.normalization, "set explicitly")
+    key = calibration_key(config, captioner, encoder, text_encoder_id)
+    other_top_k = set()
     for path in calibration_files(config, captioner):
-        entries = load_calibrations(path)
-        if not entries:
-            continue
-        entry = _matching(entries, key)
-        if entry is None:
-            unmatched.append(str(path))
-            continue
-        if config.normalization == "auto":
-            return FusionSettings(float(entry["alpha"]), str(entry["normalization"]), f"calibrated: {path}")
-        best = entry.get("by_normalization", {}).get(config.normalization)
-        if best is not None:
-            return FusionSettings(float(best["alpha"]), config.normalization,
-                                  f"calibrated: {path} (best alpha for --normalization {config.normalization})")
-    source = f"paper default {PAPER_ALPHA} (uncalibrated captioner)"
-    if unmatched:
-        source += f"; {', '.join(unmatched)} holds no entry for this triple"
-    return FusionSettings(PAPER_ALPHA, config.normalization, source)
+        for entry in load_calibrations(path):
+            if entry["key"] == key:
+                name = key["captioner"].split("@")[0].split(":")[0]
+                if config.normalization == "auto":
+                    return FusionSettings(float(entry["alpha"]), str(entry["normalization"]), f"calibrated for {name}", str(path))
+                best = entry.get("by_normalization", {}).get(config.normalization)
+                if best is not None:
+                    return FusionSettings(float(best["alpha"]), config.normalization,
+                                          f"calibrated for {name} with normalisation {config.normalization}", str(path))
+            elif {**entry["key"], "top_k": key["top_k"]} == key:
+                other_top_k.add(int(entry["key"]["top_k"]))
+    why = (f"calibrated only for top_k {', '.join(map(str, sorted(other_top_k)))}, not {key['top_k']}" if other_top_k
+           else "no calibration for this captioner")
+    return FusionSettings(PAPER_ALPHA, config.normalization, f"the paper's default: {why}")
 
 
 def write_calibration(result: CalibrationResult, path: str | Path, card: str | Path | None = None) -> Path:
@@ -203,8 +300,7 @@ def write_calibration(result: CalibrationResult, path: str | Path, card: str | P
     path = Path(path)
     entries = [e for e in load_calibrations(path) if e["key"] != result.key]
     entries.append(result.to_json())
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps({"format": FORMAT, "entries": entries}, indent=1) + "\n", encoding="utf-8")
+    atomic_write(path, json.dumps({"format": FORMAT, "entries": entries}, indent=1) + "\n")
     card = Path(card) if card else (path.parent / "MODEL_CARD.md" if (path.parent / "reference.json").is_file()
                                     else path.with_suffix(".md"))
     update_card(card, [CalibrationResult(**e) for e in entries], path.name)

@@ -6,7 +6,7 @@ import os
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from ..errors import DataError
 from ..io import load_toml
@@ -88,18 +88,23 @@ class PipelineConfig(BaseModel):
     workers: int = Field(2, ge=0, description="threads decoding images")
     executor: str = Field("local", description="local | ray (for index and caption)")
     executor_options: dict[str, Any] = Field(default_factory=dict)
-    # where each value came from ("config file X" / "flag"; "<field>_options.<key>" per option), for messages
-    _sources: dict[str, str] = PrivateAttr(default_factory=dict)
+    calibration: Path | None = Field(None, description="calibration file to take the default alpha from "
+                                     "(default: the cache folder's, then the captioner's shipped one)")
 
     @field_validator("device")
     @classmethod
     def _device(cls, value: str | None) -> str | None:
         return None if value is None else check_device(value)
 
-    @field_validator("cache_dir", mode="before")
+    @field_validator("cache_dir", "calibration", mode="before")
     @classmethod
     def _expand(cls, value: Any) -> Any:
-        return Path(value).expanduser() if isinstance(value, (str, Path)) else value
+        if not isinstance(value, (str, Path)):
+            return value
+        try:
+            return Path(value).expanduser()
+        except RuntimeError as exc:  # "~nouser/x"
+            raise ValueError(f"cannot expand {str(value)!r}: {exc}") from None
 
     @property
     def caption_db(self) -> Path:
@@ -110,29 +115,56 @@ class PipelineConfig(BaseModel):
         return self.cache_dir / "embeddings"
 
     @classmethod
-    def load(cls, path: str | Path | None = None, **overrides: Any) -> PipelineConfig:
-        """Values from a TOML file (top level or a ``[pipeline]`` table), then ``overrides`` that are not None."""
-        values: dict[str, Any] = {}
+    def load(cls, path: str | Path | None = None, base: PipelineConfig | None = None, source: str = "flags",
+             **overrides: Any) -> PipelineConfig:
+        """A validated config: ``base``'s values (or a TOML file's: top level and a ``[pipeline]`` table,
+        merged; relative paths resolved against the file's folder), then ``overrides`` that are not None
+        (an options table key by key). Every backend and option is checked (``validate_config``); an error
+        is one ``DataError`` line naming the file or ``source`` (the values that brought it)."""
+        values = base.model_dump(exclude_unset=True) if base is not None else {}
         if path is not None:
-            data = load_toml(path)
-            values = dict(data.get("pipeline", data))
-        from_file = f"config file {path}"
-        sources = {k: from_file for k in values} | {f"{k}.{o}": from_file for k, v in values.items()
-                                                   if isinstance(v, dict) for o in v}
-        for key, value in overrides.items():
-            if value is None:
-                continue
-            if isinstance(value, dict):  # an options table: a key whose value differs from the file's is a flag's
-                filed = values.get(key) if isinstance(values.get(key), dict) else {}
-                sources.update({f"{key}.{o}": from_file if o in filed and filed[o] == v else "flag"
-                                for o, v in value.items()})
-            sources[key] = "flag"
-            values[key] = value
-        try:
-            config = cls(**values)
-            config._sources = sources
-            return config
-        except ValidationError as exc:
-            where = f"config file {path}" if path else "options"
-            problems = "; ".join(f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in exc.errors())
-            raise DataError(f"{where}: {problems}") from exc
+            values = _file_values(Path(path))
+        overrides = {k: v for k, v in overrides.items() if v is not None}
+        merged = {**values, **{k: ({**values[k], **v} if isinstance(v, dict) and isinstance(values.get(k), dict) else v)
+                               for k, v in overrides.items()}}
+        if path is not None:  # the file alone first, so that its errors name it
+            own = {k: ({o: x for o, x in v.items() if o not in overrides[k]} if isinstance(overrides.get(k), dict) else v)
+                   for k, v in values.items() if k not in overrides or isinstance(overrides[k], dict)}
+            _checked(cls, own, f"config file {path}")
+        return _checked(cls, merged, source if path is None or not overrides else f"{source} over config file {path}")
+
+
+def _checked(cls: type[PipelineConfig], values: dict[str, Any], source: str) -> PipelineConfig:
+    from ..factory import validate_config
+
+    try:
+        config = cls(**values)
+    except ValidationError as exc:
+        problems = "; ".join(f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in exc.errors())
+        raise DataError(f"{source}: {problems}") from None
+    validate_config(config, source)
+    return config
+
+
+PATH_FIELDS = ("cache_dir", "calibration")
+
+
+def _file_values(path: Path) -> dict[str, Any]:
+    """The pipeline values of a TOML file: its top level and its ``[pipeline]`` table (a key in both is an
+    error); relative ``cache_dir``, ``calibration`` and ``prompt = "@file"`` resolve against the file's folder."""
+    data = load_toml(path)
+    table = data.pop("pipeline", {})
+    if not isinstance(table, dict):
+        raise DataError(f"config file {path}: 'pipeline' must be a table ([pipeline]), got {table!r}")
+    twice = sorted(set(data) & set(table))
+    if twice:
+        raise DataError(f"config file {path}: {twice[0]!r} is set both at top level and in [pipeline]; keep one")
+    values = {**data, **table}
+    folder = path.resolve().parent
+    for key in PATH_FIELDS:
+        if isinstance(values.get(key), str) and not values[key].startswith("~") and not Path(values[key]).is_absolute():
+            values[key] = str(folder / values[key])
+    prompt = values.get("prompt")
+    if isinstance(prompt, str) and prompt.startswith("@") and not Path(prompt[1:]).expanduser().is_absolute():
+        values["prompt"] = "@" + str(folder / prompt[1:])
+    return values

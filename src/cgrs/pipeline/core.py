@@ -8,7 +8,6 @@ through their stores, so each image is embedded once per encoder and captioned o
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
 from typing import Callable, Sequence
@@ -29,26 +28,35 @@ from ..factory import (
     open_embedding_store,
     validate_config,
 )
-from ..fusion.calibration import FusionSettings, resolve_fusion
+from ..fusion import MISSING_CAPTION_SCORE, Candidates, FusionSettings, Hit, Ranked, rank_candidates
+from ..fusion.calibration import resolve_fusion
 from ..index import EmbeddingStore, VectorIndex
 from ..index.store import encoder_slug
 from ..text import SentenceEncoder
 from .config import PipelineConfig
-from .ranking import MISSING_CAPTION_SCORE, Candidates, Hit, Ranked, rank_candidates
 
 Progress = Callable[[int], None]
 
 
-@dataclass
-class SearchResult:
-    """One query's hits in final order (a view of a ``Ranked``) and the per-query time of each step."""
+class SearchResult(list):
+    """One query's hits in final order (a list of ``Hit``), with the fusion that ranked them (``fusion``:
+    alpha, normalisation and where the alpha came from) and the per-query time of each step."""
 
-    query: str
-    hits: list[Hit]
-    timings_ms: dict[str, float] = field(default_factory=dict)
+    def __init__(self, query: str, hits: Sequence[Hit], fusion: FusionSettings | None = None,
+                 timings_ms: dict[str, float] | None = None) -> None:
+        super().__init__(hits)
+        self.query, self.fusion, self.timings_ms = query, fusion, dict(timings_ms or {})
 
-    def as_dict(self) -> dict:
-        return {"query": self.query, "hits": [hit.as_dict() for hit in self.hits], "timings_ms": self.timings_ms}
+    @property
+    def hits(self) -> list[Hit]:
+        return list(self)
+
+    def as_dict(self, limit: int | None = None) -> dict:
+        fusion = self.fusion
+        return {"query": self.query, "alpha": fusion.alpha if fusion else None,
+                "alpha_source": fusion.source if fusion else None,
+                "normalization": fusion.normalization if fusion else None,
+                "hits": [hit.as_dict() for hit in self[:limit]], "timings_ms": self.timings_ms}
 
 
 class GalleryIndex:
@@ -82,14 +90,14 @@ class Pipeline:
         >>> pipe.search(gallery, "a river with a bridge", k=5)[0].hits[0].image_id  # doctest: +SKIP
     """
 
-    def __init__(self, config: PipelineConfig | None = None) -> None:
+    def __init__(self, config: PipelineConfig | None = None, share: Pipeline | None = None) -> None:
         self.config = config or PipelineConfig()
-        from ..executors import validate_executor
-
         validate_config(self.config)  # every backend and option checked before any model loads or image is read
-        validate_executor(self.config)
         self._caption_vectors: dict[str, np.ndarray] = {}
         self._other_stores: dict[str, EmbeddingStore] = {}
+        if share is not None:  # a variant of ``share`` (another captioner setting): its models and stores
+            for name in ("encoder", "rescorer", "text_encoder", "caption_store", "embedding_store"):
+                self.__dict__[name] = getattr(share, name)
 
     # -- models, loaded on first use ------------------------------------------------------------
     @cached_property
@@ -142,9 +150,9 @@ class Pipeline:
         """Embeddings of ``images`` in order; only images the store lacks are decoded and encoded, by the
         configured executor (``local`` or ``ray``). A large gallery comes back memory-mapped
         (``EmbeddingStore.matrix``), never gathered into RAM."""
-        from ..executors import executor_for
+        from ..executors import build_executor
 
-        executor_for(self).embed(self, images, progress)
+        build_executor(self.config).embed(self.config, lambda: self.encoder, self.embedding_store, images, progress)
         return self.embedding_store.matrix([image.key for image in images])
 
     def pending_embeddings(self, images: Sequence[GalleryImage]) -> int:
@@ -166,12 +174,14 @@ class Pipeline:
         return self.encoder.encode_texts(list(texts))
 
     def coarse(self, gallery: GalleryIndex, query_vectors: np.ndarray, texts: Sequence[str], k: int | None = None,
-               use_rescorer: bool = True) -> Candidates:
-        """Top-K by cosine; with a rescorer, top ``k_itm`` by cosine re-sorted by the rescorer, then top-K."""
-        k = min(k or self.config.top_k, len(gallery))
+               use_rescorer: bool = True, mask: np.ndarray | None = None) -> Candidates:
+        """Top-K by cosine among the rows ``mask`` allows (all by default); with a rescorer, the top
+        ``k_itm`` by cosine re-sorted by the rescorer, then the top-K."""
+        k = min(k or self.config.top_k, len(gallery) if mask is None else int(np.count_nonzero(mask)))
         rescorer = self.rescorer if use_rescorer else None
         depth = max(k, self.config.k_itm) if rescorer else k
-        itc, rows = gallery.index.search(query_vectors, min(depth, len(gallery)))
+        itc, rows = gallery.index.search(query_vectors, depth, mask=mask) if mask is not None else \
+            gallery.index.search(query_vectors, min(depth, len(gallery)))
         if rescorer is None:
             return Candidates(rows[:, :k], itc[:, :k], itc[:, :k])
         out_rows, out_scores, out_itc = [], [], []
@@ -187,9 +197,14 @@ class Pipeline:
     # -- stage 2 ----------------------------------------------------------------------------------
     def caption(self, images: Sequence[GalleryImage], progress: Progress | None = None) -> CaptionRunReport:
         """Caption the images the store lacks (each distinct image once), with the configured executor."""
-        from ..executors import executor_for
+        from ..executors import build_executor
 
-        return executor_for(self).caption(self, images, progress)
+        return build_executor(self.config).caption(self.config, self.captioner, self.caption_store, images, progress)
+
+    def missing_captions(self, images: Sequence[GalleryImage]) -> int:
+        """How many distinct images the caption store lacks a caption of (by this captioner and prompt)."""
+        captioner = self.captioner
+        return len(self.caption_store.missing([image.key for image in images], captioner.id, captioner.prompt_hash))
 
     def captions_for(self, images: Sequence[GalleryImage]) -> list[str | None]:
         captioner = self.captioner
@@ -233,70 +248,85 @@ class Pipeline:
 
     # -- the ranking core ---------------------------------------------------------------------------
     def fusion_settings(self, alpha: float | None = None) -> FusionSettings:
-        """The alpha and normalisation fusion uses: an explicit ``alpha`` (argument, flag or config) wins,
-        else the calibration stored with the captioner for this (encoder, captioner, text encoder), else
-        the paper's 0.3 (``cgrs.fusion.calibration.resolve_fusion``)."""
-        if alpha is not None:
-            return FusionSettings(float(alpha), self.config.normalization, "argument")
-        return resolve_fusion(self.config, self.captioner, self.encoder.id, self.text_encoder.id)
+        """The alpha and normalisation fusion uses, and where they came from: an explicit ``alpha`` (here or in
+        the config) with the configured normalisation, else the calibration of this (encoder, captioner, text
+        encoder), else the paper's 0.3 (``cgrs.fusion.calibration.resolve_fusion``)."""
+        return resolve_fusion(self.config, self.captioner, self.encoder, self.text_encoder.id, alpha)
 
     def candidates(self, gallery: GalleryIndex, texts: Sequence[str], k: int | None = None, *,
-                   captions: bool = True, query_vectors: np.ndarray | None = None,
+                   captions: bool = True, query_vectors: np.ndarray | None = None, mask: np.ndarray | None = None,
                    progress: Progress | None = None) -> Candidates:
-        """Stage 1 (and the rescorer) for each text, then, with ``captions``, the caption score of every
-        candidate (captions the store lacks are made first, each distinct image once).
+        """Stage 1 (and the rescorer) for each text, then, with ``captions``, the caption score of the first
+        ``top_k`` candidates (captions the store lacks are made first, each distinct image once).
 
         Args:
             gallery: the built gallery index (``build_index``).
-            texts: the query texts.
-            k: candidates per query (default ``top_k``; at most the gallery size).
+            texts: the query texts (caption scores compare them with the captions).
+            k: candidates per query (default ``top_k``); beyond ``top_k`` they stay in coarse order.
             captions: compute caption scores (False: stage 1 only, e.g. to plan captioning).
-            query_vectors: stage-1 query embeddings when already computed.
+            query_vectors: stage-1 query embeddings when already computed (e.g. an example image's).
+            mask: the gallery rows a query may return (a filter), None for all.
             progress: advanced by the number of images captioned.
 
         Returns:
-            ``Candidates`` with per-query timings in ``timings_ms``.
+            ``Candidates`` (``reranked`` = the columns fusion re-sorts) with per-query timings.
         """
         texts = list(texts)
         n = max(1, len(texts))
         t0 = time.perf_counter()
         vectors = self.encode_queries(texts) if query_vectors is None else query_vectors
         t1 = time.perf_counter()
-        cand = self.coarse(gallery, vectors, texts, k)
+        cand = self.coarse(gallery, vectors, texts, max(k or 0, self.config.top_k), mask=mask)
+        if k is not None and k < cand.rows.shape[1]:
+            cand = cand.top(k)
+        cand.reranked = min(self.config.top_k, cand.rows.shape[1])
         t2 = time.perf_counter()
-        timings = {"encode_query": (t1 - t0) * 1e3 / n, "stage1": (t2 - t1) * 1e3 / n}
-        if captions:
-            needed = [gallery.images[r] for r in np.unique(cand.rows).tolist()]
-            self.caption(needed, progress)
-            self.caption_vectors(needed)  # embedded once per image
-            t3 = time.perf_counter()
-            cand.caption = self.semantic_scores(self.text_encoder.encode(texts), gallery, cand.rows)
-            t4 = time.perf_counter()
-            timings.update(captions=(t3 - t2) * 1e3 / n, caption_scores=(t4 - t3) * 1e3 / n)
-        cand.timings_ms = timings
+        cand.timings_ms = {"encode_query": (t1 - t0) * 1e3 / n, "stage1": (t2 - t1) * 1e3 / n}
+        return self.add_caption_scores(gallery, texts, cand, progress) if captions else cand
+
+    def add_caption_scores(self, gallery: GalleryIndex, texts: Sequence[str], cand: Candidates,
+                           progress: Progress | None = None) -> Candidates:
+        """Set ``cand.caption``: cos(text, caption) for the re-ranked columns (captions the store lacks are
+        made first, each distinct image once), ``MISSING_CAPTION_SCORE`` elsewhere. Returns ``cand``."""
+        n = max(1, len(texts))
+        t = time.perf_counter()
+        top = cand.rows[:, :cand.reranked]
+        needed = [gallery.images[r] for r in np.unique(top).tolist()]
+        self.caption(needed, progress)
+        self.caption_vectors(needed)  # embedded once per image
+        t1 = time.perf_counter()
+        cand.caption = np.full(cand.rows.shape, MISSING_CAPTION_SCORE, np.float32)
+        if len(texts) and top.size:
+            cand.caption[:, :top.shape[1]] = self.semantic_scores(self.text_encoder.encode(list(texts)), gallery, top)
+        cand.timings_ms.update(captions=(t1 - t) * 1e3 / n, caption_scores=(time.perf_counter() - t1) * 1e3 / n)
         return cand
 
-    def rank(self, gallery: GalleryIndex, texts: Sequence[str], k: int | None = None,
-             alpha: float | None = None, progress: Progress | None = None) -> Ranked:
-        """Both stages for each text: candidates, caption scores, fusion, final order.
+    def rank(self, gallery: GalleryIndex, texts: Sequence[str], k: int | None = None, alpha: float | None = None,
+             progress: Progress | None = None, mask: np.ndarray | None = None) -> Ranked:
+        """Both stages for each text: candidates, caption scores, fusion, final order (the top ``top_k``
+        re-ranked, the rest of the ``k`` in coarse order).
 
         Example:
             >>> ranked = pipeline.rank(gallery, ["a river with a bridge"], k=10)  # doctest: +SKIP
             >>> ranked.rows[0][:3]  # gallery rows, best first  # doctest: +SKIP
         """
-        cand = self.candidates(gallery, texts, k, progress=progress)
+        cand = self.candidates(gallery, texts, k, progress=progress, mask=mask)
         fusion = self.fusion_settings(alpha)
         t = time.perf_counter()
         ranked = rank_candidates(cand, fusion.alpha, fusion.normalization)
         ranked.timings_ms["rerank"] = (time.perf_counter() - t) * 1e3 / max(1, len(cand))
+        ranked.fusion = fusion
         return ranked
 
     def results(self, gallery: GalleryIndex, ranked: Ranked, texts: Sequence[str]) -> list[SearchResult]:
-        """``SearchResult`` views of a ranking, with the stored caption of every hit."""
+        """``SearchResult`` views of a ranking: every hit with its file and its stored caption."""
         out = []
         for q, text in enumerate(texts):
-            captions = self.captions_for([gallery.images[r] for r in ranked.rows[q].tolist()])
-            out.append(SearchResult(text, ranked.hits(q, gallery.ids, captions), dict(ranked.timings_ms)))
+            images = [gallery.images[r] for r in ranked.rows[q].tolist()]
+            hits = ranked.hits(q, gallery.ids, self.captions_for(images))
+            for hit, image in zip(hits, images):
+                hit.path = str(Path(image.path).resolve())
+            out.append(SearchResult(text, hits, ranked.fusion, ranked.timings_ms))
         return out
 
     def search(self, gallery: GalleryIndex, texts: str | Sequence[str], k: int | None = None,

@@ -13,11 +13,12 @@ import numpy as np
 
 from ..data.dataset import Dataset
 from ..errors import DataError
+from ..fusion import MISSING_CAPTION_SCORE, NORMALIZATIONS, Candidates, Ranked, rank_candidates
+from ..fusion.calibration import CalibrationResult, CalibrationSettings, Fold, assign_folds, calibration_key, fit, restrict
 from ..index.exact import exact_search
 from ..metrics import DEFAULT_KS, RecallResult, recall_at_k, write_per_query
 from ..metrics.ceiling import strict_ceiling
 from .core import GalleryIndex, Pipeline
-from .ranking import MISSING_CAPTION_SCORE, Candidates, Ranked, extend, rank_candidates
 
 ProgressFactory = Callable[[str, int], Callable[[int], None]]
 
@@ -30,18 +31,18 @@ def _no_progress(_label: str, _total: int) -> Callable[[int], None]:
 class Prepared:
     """Everything fusion needs, computed once: a sweep over alpha only re-ranks these arrays.
 
-    ``t2i`` (text to image) and ``i2t`` (image to text) are the candidate lists fusion re-ranks, with
-    their caption scores; ``t2i_itc`` is the deep ITC list the coarse stage is measured on and that
-    fills ranks beyond ``top_k``.
+    ``t2i`` (text to image) and ``i2t`` (image to text) are the candidate lists fusion re-ranks (the first
+    ``top_k`` of each, caption scores set; the rest fills ranks beyond ``top_k`` in coarse order), as deep
+    as the largest K; ``t2i_itc`` is the ITC list the coarse stage is measured on (``t2i`` itself without
+    a rescorer).
     """
 
     dataset: Dataset
     gallery: GalleryIndex
     ks: tuple[int, ...]
     t2i_itc: Candidates                     # deep ITC list (coarse stage)
-    t2i: Candidates                         # what fusion re-ranks (ITC or ITC+rescorer), top_k deep, captions scored
-    i2t: Candidates | None = None           # image -> query candidates (ITC), top_k deep, captions scored
-    i2t_deep: np.ndarray | None = None      # image -> query rows, deep ITC order
+    t2i: Candidates                         # what fusion re-ranks (ITC or ITC+rescorer), captions scored
+    i2t: Candidates | None = None           # image -> query candidates (ITC), captions scored
     timings: dict[str, float] = field(default_factory=dict)
 
     def rank_t2i(self, alpha: float, normalization: str) -> Ranked:
@@ -123,60 +124,54 @@ def prepare(pipeline: Pipeline, dataset: Dataset, ks: Sequence[int] = DEFAULT_KS
 
     t = time.perf_counter()
     depth = max(max(ks), cfg.top_k)
-    itc = pipeline.coarse(gallery, query_vectors, texts, depth, use_rescorer=False)
-    t2i = pipeline.coarse(gallery, query_vectors, texts, cfg.top_k) if pipeline.rescorer else itc.top(cfg.top_k)
-    i2t_deep = None
+    t2i = pipeline.candidates(gallery, texts, depth, captions=False, query_vectors=query_vectors)
+    itc = pipeline.coarse(gallery, query_vectors, texts, depth, use_rescorer=False) if t2i.rescored else t2i
     i2t = None
     if "image_to_text" in directions and len(texts):
-        i2t_itc, i2t_deep = exact_search(gallery.vectors, query_vectors, min(depth, len(texts)))
-        top = min(cfg.top_k, i2t_deep.shape[1])
-        i2t = Candidates(i2t_deep[:, :top], i2t_itc[:, :top], i2t_itc[:, :top])
+        i2t_itc, i2t_rows = exact_search(gallery.vectors, query_vectors, min(depth, len(texts)))
+        i2t = Candidates(i2t_rows, i2t_itc, i2t_itc, reranked=min(cfg.top_k, i2t_rows.shape[1]))
     timings["stage1_search"] = time.perf_counter() - t
 
     t = time.perf_counter()
     # image to text: every image's caption scores its candidate texts, so every image needs one
-    needed_rows = np.arange(len(gallery)) if i2t is not None else np.unique(t2i.rows)
-    needed = [gallery.images[r] for r in needed_rows]
-    report = pipeline.caption(needed, progress("caption", len(pipeline.caption_store.missing(
-        [i.key for i in needed], pipeline.captioner.id, pipeline.captioner.prompt_hash))))
+    needed = gallery.images if i2t is not None else [gallery.images[r] for r in np.unique(t2i.rows[:, :t2i.reranked])]
+    report = pipeline.caption(needed, progress("caption", pipeline.missing_captions(needed)))
     timings["caption"] = time.perf_counter() - t
     timings["captions_new"] = report.captioned
     timings["captions_failed"] = report.failed
 
     t = time.perf_counter()
-    sem_queries = pipeline.text_encoder.encode(texts)
-    t2i.caption = pipeline.semantic_scores(sem_queries, gallery, t2i.rows)
+    pipeline.add_caption_scores(gallery, texts, t2i)
     if i2t is not None:
-        image_vectors = pipeline.caption_vectors(gallery.images)
+        sem_queries = pipeline.text_encoder.encode(texts)
         i2t.caption = np.full(i2t.rows.shape, MISSING_CAPTION_SCORE, np.float32)
-        for i, vec in enumerate(image_vectors):
+        for i, vec in enumerate(pipeline.caption_vectors(gallery.images)):
             if vec is not None:
-                i2t.caption[i] = (sem_queries[i2t.rows[i]] @ vec.T).max(axis=1)
+                i2t.caption[i, :i2t.reranked] = (sem_queries[i2t.rows[i, :i2t.reranked]] @ vec.T).max(axis=1)
     timings["semantic_scores"] = time.perf_counter() - t
-    return Prepared(dataset, gallery, tuple(ks), itc, t2i, i2t, i2t_deep, timings)
+    return Prepared(dataset, gallery, tuple(ks), itc, t2i, i2t, timings)
 
 
-def score(prep: Prepared, alpha: float, normalization: str, top_k: int | None = None) -> dict[str, dict[str, dict[str, RecallResult]]]:
-    """Recall of every stage for one alpha, from prepared candidates (``top_k`` is kept for callers; the
-    prepared lists already have that depth). Returns ``{direction: {protocol: {stage: RecallResult}}}``."""
+def score(prep: Prepared, alpha: float, normalization: str) -> dict[str, dict[str, dict[str, RecallResult]]]:
+    """Recall of every stage for one alpha, from prepared candidates. Returns
+    ``{direction: {protocol: {stage: RecallResult}}}``."""
     data, ks = prep.dataset, prep.ks
     results: dict[str, dict[str, dict[str, RecallResult]]] = {"text_to_image": {}}
-    reranked = extend(prep.rank_t2i(alpha, normalization).rows, prep.t2i_itc.rows)
-    rescored = extend(prep.t2i.rows, prep.t2i_itc.rows) if prep.t2i.rescored else None
+    reranked = prep.rank_t2i(alpha, normalization).rows
     for protocol in data.protocols:
         relevant = data.relevant_indices(protocol)
         stages = {"coarse": recall_at_k(prep.t2i_itc.rows, relevant, ks)}
-        if rescored is not None:
-            stages["rescored"] = recall_at_k(rescored, relevant, ks)
+        if prep.t2i.rescored:
+            stages["rescored"] = recall_at_k(prep.t2i.rows, relevant, ks)
         stages["reranked"] = recall_at_k(reranked, relevant, ks)
         results["text_to_image"][protocol] = stages
     if prep.i2t is not None:
         results["image_to_text"] = {}
         # no rescorer runs in this direction: "auto" resolves as for cosines
-        reranked = extend(rank_candidates(prep.i2t, alpha, normalization).rows, prep.i2t_deep)
+        reranked = rank_candidates(prep.i2t, alpha, normalization).rows
         for protocol in data.protocols:
             relevant = data.image_to_text_relevance(protocol)
-            results["image_to_text"][protocol] = {"coarse": recall_at_k(prep.i2t_deep, relevant, ks),
+            results["image_to_text"][protocol] = {"coarse": recall_at_k(prep.i2t.rows, relevant, ks),
                                                   "reranked": recall_at_k(reranked, relevant, ks)}
     return results
 
@@ -191,7 +186,7 @@ def report_from(pipeline: Pipeline, prep: Prepared) -> EvalReport:
     """The report of the pipeline's fusion (``Pipeline.fusion_settings``) over prepared candidates."""
     cfg, dataset = pipeline.config, prep.dataset
     fusion = pipeline.fusion_settings()
-    results = score(prep, fusion.alpha, fusion.normalization, cfg.top_k)
+    results = score(prep, fusion.alpha, fusion.normalization)
     return EvalReport(dataset.name, json.loads(cfg.model_dump_json()), prep.ks, results, _ceiling(dataset, prep.ks),
                       prep.timings, len(dataset.queries), len(dataset.images),
                       {"alpha": fusion.alpha, "normalization": fusion.normalization, "source": fusion.source})
@@ -263,16 +258,68 @@ class SweepResult:
 
 def sweep_alpha(pipeline: Pipeline, dataset: Dataset, alphas: Sequence[float], ks: Sequence[int] = DEFAULT_KS,
                 progress: ProgressFactory = _no_progress, prepared: Prepared | None = None) -> SweepResult:
+    """Recall of the re-ranked ranking at each alpha (each with the normalisation ``fusion_settings(alpha)``
+    gives, the same as a search with that alpha)."""
     prep = prepared or prepare(pipeline, dataset, ks, progress, directions=("text_to_image",))
-    cfg = pipeline.config
     table: dict[str, dict[str, list[float]]] = {}
     coarse: dict[str, dict[str, float]] = {}
-    normalization = pipeline.fusion_settings().normalization  # calibrated with its alpha, or the config's
     for alpha in alphas:
-        results = score(prep, float(alpha), normalization, cfg.top_k)["text_to_image"]
-        for protocol, stages in results.items():
+        fusion = pipeline.fusion_settings(float(alpha))
+        for protocol, stages in score(prep, fusion.alpha, fusion.normalization)["text_to_image"].items():
             row = table.setdefault(protocol, {f"R@{k}": [] for k in ks})
             for k in ks:
                 row[f"R@{k}"].append(stages["reranked"].recalls[k])
             coarse[protocol] = {f"R@{k}": stages["coarse"].recalls[k] for k in ks}
     return SweepResult([float(a) for a in alphas], table, coarse)
+
+
+def calibrate(pipeline: Pipeline, dataset: Dataset, settings: CalibrationSettings | None = None,
+              progress: ProgressFactory = _no_progress, log: Callable[[str], None] | None = None) -> CalibrationResult:
+    """Fit alpha and the normalisation of ``pipeline``'s triple by k-fold cross-validation on ``dataset``
+    (``cgrs.fusion.calibration.fit``); for caption transfer each fold's images are held out of the
+    reference set (the fold's pipeline shares every model and store but the captioner).
+
+    Args:
+        pipeline: a ``Pipeline`` whose config names the encoder, captioner and sentence encoder.
+        dataset: the split to fit on (a captions JSONL split; for caption transfer, the reference split).
+        settings: folds, alpha grid, normalisations, Ks, protocol, seed.
+        progress: a progress-bar factory as ``prepare`` takes; log: called with one line per fold.
+
+    Returns:
+        the ``CalibrationResult`` (write it with ``write_calibration``).
+    """
+    settings = settings or CalibrationSettings()
+    unknown = [n for n in settings.normalizations if n not in NORMALIZATIONS]
+    if unknown:
+        raise DataError(f"--normalizations: unknown normalisation {unknown[0]!r}; known: {', '.join(NORMALIZATIONS)}")
+    if settings.protocol not in dataset.protocols:
+        raise DataError(f"dataset {dataset.name!r} has no {settings.protocol!r} protocol (has: "
+                        f"{', '.join(dataset.protocols) or 'none'}); calibrate on a captions JSONL split")
+    if not settings.alphas or min(settings.alphas) < 0 or max(settings.alphas) > 1:
+        raise DataError("--alpha-step: alphas must lie in [0, 1]")
+    captioner = pipeline.captioner
+    held_out = hasattr(captioner, "reference") and hasattr(captioner, "exclude")
+    if held_out:
+        outside = sum(1 for image in dataset.images if image.key not in set(captioner.reference.keys))
+        if outside:
+            raise DataError(f"dataset {dataset.name!r}: {outside} of {len(dataset.images)} images are not in the "
+                            f"captioner's reference set {captioner.reference.folder}; calibrate caption "
+                            "transfer on the split its reference set was built from (--split train)")
+    key_of = {image.image_id: image.key for image in dataset.images}
+    folds = []
+    for f, ids in enumerate(assign_folds([image.image_id for image in dataset.images], settings.folds, settings.seed)):
+        fold = restrict(dataset, ids, f"{dataset.name}:fold{f + 1}of{settings.folds}")
+        pipe = pipeline
+        if held_out:
+            options = {**pipeline.config.captioner_options, "exclude": sorted(key_of[i] for i in ids)}
+            pipe = Pipeline(pipeline.config.model_copy(update={"captioner_options": options}), share=pipeline)
+        prep = prepare(pipe, fold, settings.ks, progress, directions=("text_to_image",))
+        folds.append(Fold(prep.t2i, prep.t2i_itc.rows, {p: fold.relevant_indices(p) for p in fold.protocols},
+                          len(fold.images), pipe.captioner.id, {"held_out": held_out}))
+        if log:
+            log(f"fold {f + 1}/{settings.folds}: {len(fold.images)} images, {len(fold.queries)} queries, "
+                f"captioner {pipe.captioner.id}")
+        if pipe is not pipeline:
+            pipe.captioner.close()
+    key = calibration_key(pipeline.config, captioner, pipeline.encoder, pipeline.text_encoder.id)
+    return fit(folds, settings, key, dataset.name, pipeline.config.normalization)
