@@ -20,8 +20,8 @@ from cgrs.fusion.calibration import (
     resolve_fusion,
     write_calibration,
 )
+from cgrs.fusion.calibration import assign_folds
 from cgrs.pipeline import PipelineConfig
-from cgrs.pipeline.calibrate import assign_folds
 
 
 @pytest.fixture(scope="module")
@@ -85,7 +85,7 @@ def test_resolve_fusion_order(tmp_path):
     args = ("openai:gpt-4o-t0-m256", "lite:a@1", "minilm:b")
     uncalibrated = resolve_fusion(cfg, *args)
     assert (uncalibrated.alpha, uncalibrated.normalization) == (PAPER_ALPHA, "auto")  # the ranking core resolves "auto" per candidate list
-    assert uncalibrated.source == "paper default 0.3 (uncalibrated captioner)"
+    assert "paper" in uncalibrated.source and uncalibrated.file is None
 
     key = calibration_key(cfg, *args)
     path = write_calibration(_result(key, 0.65, "zscore", {"none": {"alpha": 0.8, "objective": 50.0},
@@ -93,19 +93,28 @@ def test_resolve_fusion_order(tmp_path):
                              tmp_path / CALIBRATION_FILE)
     assert (tmp_path / "calibration.md").read_text().count("alpha 0.65") >= 1    # the card section beside it
     found = resolve_fusion(cfg, *args)
-    assert (found.alpha, found.normalization, found.source) == (0.65, "zscore", f"calibrated: {path}")
-    # the same weights in another compute precision share the calibration
-    fp16 = resolve_fusion(cfg, args[0], "lite:a+image-fp16+text-bf16@1", args[2])
-    assert (fp16.alpha, fp16.source) == (0.65, f"calibrated: {path}")
+    assert (found.alpha, found.normalization, found.file) == (0.65, "zscore", str(path))
+    assert "calibrated" in found.source
+    # the same weights in another compute precision share the calibration: the key is the model id
+
+    class Fp16Encoder:
+        id, model_id = "lite:a+image-fp16+text-bf16@1", "lite:a@1"
+
+    fp16 = resolve_fusion(cfg, args[0], Fp16Encoder(), args[2])
+    assert (fp16.alpha, fp16.file) == (0.65, str(path))
     # an explicit normalisation takes the calibrated alpha for that normalisation
     none = resolve_fusion(cfg.model_copy(update={"normalization": "none"}), *args)
-    assert (none.alpha, none.normalization) == (0.8, "none") and none.source.startswith("calibrated:")
-    # an explicit alpha (flag or config) always wins
+    assert (none.alpha, none.normalization, none.file) == (0.8, "none", str(path))
+    # an explicit alpha (config or argument) always wins, with the configured normalisation
     explicit = resolve_fusion(cfg.model_copy(update={"alpha": 0.3}), *args)
-    assert (explicit.alpha, explicit.normalization, explicit.source) == (0.3, "auto", "--alpha/config")
-    # another triple (here: another top-k) is not calibrated by this entry
+    assert (explicit.alpha, explicit.normalization, explicit.file) == (0.3, "auto", None)
+    assert resolve_fusion(cfg, *args, alpha=0.4).alpha == 0.4
+    # another top-k is not calibrated by this entry, and the source says which top-k is
     other = resolve_fusion(cfg.model_copy(update={"top_k": 10}), *args)
-    assert other.alpha == PAPER_ALPHA and "holds no entry for this triple" in other.source
+    assert other.alpha == PAPER_ALPHA and "top_k 20" in other.source
+    # --calibration names the one file to read
+    elsewhere = resolve_fusion(cfg.model_copy(update={"calibration": tmp_path / "none.json"}), *args)
+    assert elsewhere.alpha == PAPER_ALPHA and elsewhere.file is None
 
     # a second triple is added beside the first, the same triple replaced
     write_calibration(_result(calibration_key(cfg.model_copy(update={"top_k": 10}), *args), 0.9, "none",
@@ -115,7 +124,7 @@ def test_resolve_fusion_order(tmp_path):
     assert sorted(e["alpha"] for e in entries) == [0.7, 0.9]
 
     path.write_text("{not json")
-    with pytest.raises(DataError, match="calibration.json: invalid JSON"):
+    with pytest.raises(DataError, match="calibration.json"):
         resolve_fusion(cfg, *args)
 
 
@@ -126,8 +135,8 @@ def test_shipped_calibration_is_the_embedded_default(captioner, tmp_path):
     from cgrs.text import TEXT_ENCODERS
 
     text_id = TEXT_ENCODERS.create("minilm", device="cpu").id
-    fusion = resolve_fusion(PipelineConfig(cache_dir=tmp_path), captioner, captioner.encoder.id, text_id)
-    assert fusion.source == f"calibrated: {shipped}"
+    fusion = resolve_fusion(PipelineConfig(cache_dir=tmp_path), captioner, captioner.encoder, text_id)
+    assert fusion.file == str(shipped)
     entry = json.loads(shipped.read_text())["entries"][0]
     assert (fusion.alpha, fusion.normalization) == (entry["alpha"], entry["normalization"])
     assert entry["settings"]["held_out_from_reference"] is True and entry["split"] == "train"
@@ -165,7 +174,7 @@ def test_calibrate_command_end_to_end(train_subset, captioner, tmp_path):
     result = CliRunner().invoke(app, args)
     assert result.exit_code == 0, result.output
     said = " ".join(result.output.split())
-    assert "chosen: alpha" in said and "it is now the default alpha for" in said and output.is_file()
+    assert "chosen: alpha" in said and f"--calibration {output}" in said and output.is_file()  # not a file runs read
 
     entry = json.loads(output.read_text())["entries"][0]
     assert entry["settings"]["held_out_from_reference"] is True
@@ -188,12 +197,13 @@ def test_calibrate_command_end_to_end(train_subset, captioner, tmp_path):
     assert not store.get_many(keys, entry["key"]["captioner"], cap.prompt_hash)
     assert sum(len(store.get_many(keys, i, cap.prompt_hash)) for i in fold_ids) == 18
 
-    # the file is where resolve_fusion looks for a cache-folder calibration: it becomes the default
+    # in a cache folder (or named by --calibration), the file becomes the default
     from cgrs.text import TEXT_ENCODERS
 
-    cfg = PipelineConfig(cache_dir=output.parent, top_k=10)
-    fusion = resolve_fusion(cfg, cap, cap.encoder.id, TEXT_ENCODERS.create("minilm", device="cpu").id)
-    assert fusion.source == f"calibrated: {output}" and fusion.alpha == entry["alpha"]
+    text_id = TEXT_ENCODERS.create("minilm", device="cpu").id
+    for cfg in (PipelineConfig(cache_dir=output.parent, top_k=10), PipelineConfig(calibration=output, top_k=10)):
+        fusion = resolve_fusion(cfg, cap, cap.encoder, text_id)
+        assert fusion.file == str(output) and fusion.alpha == entry["alpha"]
 
 
 def test_identical_reference_images_are_all_left_out(captioner):
@@ -245,5 +255,5 @@ def test_calibrate_a_captioner_without_reference_writes_to_the_cache(small_galle
     cfg = PipelineConfig(cache_dir=cache, captioner="calibration-test")
     from cgrs.encoders import ENCODERS
 
-    fusion = resolve_fusion(cfg, ClassName(), ENCODERS.create("lite", device="cpu").id, TEXT_ENCODERS.create("minilm", device="cpu").id)
-    assert fusion.source == f"calibrated: {path}" and fusion.alpha == entry["alpha"]
+    fusion = resolve_fusion(cfg, ClassName(), ENCODERS.create("lite", device="cpu"), TEXT_ENCODERS.create("minilm", device="cpu").id)
+    assert fusion.file == str(path) and fusion.alpha == entry["alpha"]

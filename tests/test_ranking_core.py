@@ -17,7 +17,7 @@ from tests.conftest import REPO, run_cli
 
 from cgrs import Candidates, Hit, Retriever
 from cgrs.errors import DataError
-from cgrs.pipeline.ranking import MISSING_CAPTION_SCORE, rank_candidates
+from cgrs.fusion import MISSING_CAPTION_SCORE, rank_candidates
 
 K = 10
 
@@ -54,7 +54,7 @@ def test_library_cli_and_http_api_rank_alike(small_gallery, tmp_path):
             served = [client.get("/api/search", params={"q": text, "k": K}).json()["hits"] for text in texts]
 
     result = run_cli(["search", *texts, "--data", small_gallery, "--cache-dir", cache, "--top-k", K,
-                      "--json", "-n", K])
+                      "--json", "-k", K])
     assert result.code == 0, result.output
     cli = [answer["hits"] for answer in json.loads(result.stdout)]
 

@@ -23,7 +23,7 @@ def test_spec_parsing_and_unknown_names():
     assert reg.describe() == {"echo": "returns its arguments"}
     with pytest.raises(UnknownBackendError) as err:
         reg.create("nope:x")
-    assert str(err.value) == "unknown widget backend 'nope:x'; known: echo"
+    assert "nope:x" in str(err.value) and "echo" in str(err.value)
     with pytest.raises(ValueError, match="registered twice"):
         reg.register("echo")(echo)
 
@@ -33,7 +33,7 @@ def test_every_role_has_its_backends():
     assert {"exact", "faiss-flat", "faiss-hnsw", "faiss-ivf"} <= set(INDEXES.names())
     assert {"retrieval"} <= set(CAPTIONERS.names())
     assert {"minilm", "st", "bert-mean"} <= set(TEXT_ENCODERS.names())
-    assert set(NORMALIZERS.names()) == {"none", "minmax", "zscore"}
+    assert set(NORMALIZERS) == {"none", "minmax", "zscore"}
     assert {"captions-jsonl", "geotext", "folder"} == set(READERS.names())
     for registry in (ENCODERS, INDEXES, CAPTIONERS, TEXT_ENCODERS, RESCORERS):
         with pytest.raises(UnknownBackendError, match=f"unknown {registry.role} backend 'bogus'"):

@@ -3,7 +3,6 @@ progress bars and the checks run before any work."""
 
 from __future__ import annotations
 
-import contextlib
 import functools
 import inspect
 import math
@@ -11,22 +10,19 @@ import os
 import sys
 import tempfile
 from pathlib import Path
-from typing import Annotated, Any, Callable, Iterator, Optional
+from typing import Annotated, Any, Callable, Optional
 
 import tomllib
 import typer
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 from rich.text import Text
 
 from ..errors import DataError, check_text
+from ..progress import WIDE, console, progress_bars, stage_progress  # noqa: F401  (the commands take them from here)
 
 # User and model text is data: no console reads markup. Piped or redirected output keeps its full width.
-_WIDE = 1 << 16
-console = Console(stderr=True, markup=False, highlight=False, soft_wrap=True,
-                  width=None if sys.stderr.isatty() else _WIDE)
-out = Console(markup=False, highlight=False, soft_wrap=True, width=None if sys.stdout.isatty() else _WIDE)
+out = Console(markup=False, highlight=False, soft_wrap=True, width=None if sys.stdout.isatty() else WIDE)
 
 ConfigOpt = Annotated[Optional[Path], typer.Option("--config", "-c", help="TOML config file (top level or a [pipeline] table; relative paths are the file's); flags override its values")]
 CacheOpt = Annotated[Optional[Path], typer.Option("--cache-dir", help="where the embedding and caption stores live (default: CGRS_CACHE_DIR, else the user cache folder, e.g. ~/.cache/cgrs)")]
@@ -141,38 +137,6 @@ def load_dataset(data: dict[str, Any]):
         return open_dataset(DEMO_GALLERY, data.get("split") or "val")
     return open_dataset(data["data"], data.get("split"), data.get("queries"), data.get("image_root"),
                         bool(data.get("off_by_one")))
-
-
-def _columns() -> tuple:
-    return (TextColumn("{task.description:<16}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-            TextColumn("eta"), TimeRemainingColumn())
-
-
-@contextlib.contextmanager
-def progress_bars() -> Iterator[Callable[[str, int], Callable[[int], None]]]:
-    """A factory of progress bars: ``factory(label, total)`` returns an ``advance(n)`` callback."""
-    with Progress(*_columns(), console=console, transient=False) as bars:
-        def factory(label: str, total: int) -> Callable[[int], None]:
-            if total <= 0:
-                return lambda _n: None
-            task = bars.add_task(label, total=total)
-            return lambda n: bars.advance(task, n)
-
-        yield factory
-
-
-@contextlib.contextmanager
-def stage_progress() -> Iterator[Callable[[str, int, int], None]]:
-    """Progress bars driven by ``progress(stage, done, total)`` calls (one bar per stage)."""
-    with Progress(*_columns(), console=console) as bars:
-        tasks: dict[str, int] = {}
-
-        def update(stage: str, done: int, total: int) -> None:
-            if stage not in tasks:
-                tasks[stage] = bars.add_task(stage, total=total)
-            bars.update(tasks[stage], completed=done, total=total)
-
-        yield update
 
 
 def print_report(report) -> None:

@@ -12,22 +12,24 @@ Example:
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 from ..data.dataset import Dataset, GalleryImage
-from ..errors import DataError
+from ..errors import DataError, check_text
+from ..fusion import Ranked
 from .config import PipelineConfig
-from .core import GalleryIndex, Pipeline, Progress
-from .ranking import Hit, Ranked
+from .core import GalleryIndex, Pipeline, SearchResult
 
 
 class Retriever:
     """Index a gallery once, then search it with text.
 
     Args:
-        config: a ``PipelineConfig`` (default: the embedded default, ``lite`` + caption transfer), or
-            keyword overrides of its fields (``Retriever(captioner="openai:gpt-4o", top_k=20)``).
+        config: a ``PipelineConfig`` (default: the embedded default, ``lite`` + caption transfer).
+        **overrides: fields of ``PipelineConfig`` over ``config`` (``Retriever(captioner="openai:gpt-4o",
+            top_k=20)``), validated like the config itself.
 
     Example:
         >>> retriever = Retriever(cache_dir="/tmp/cgrs")                 # doctest: +SKIP
@@ -36,31 +38,32 @@ class Retriever:
     """
 
     def __init__(self, config: PipelineConfig | None = None, **overrides: Any) -> None:
-        if config is not None and overrides:
-            config = config.model_copy(update=overrides)
-        elif config is None:
-            config = PipelineConfig.load(None, **overrides)
+        if overrides or config is None:
+            config = PipelineConfig.load(None, base=config, source="Retriever arguments", **overrides)
         self.pipeline = Pipeline(config)
         self.gallery: GalleryIndex | None = None
         self.dataset: Dataset | None = None
+        self.closed = False
 
     @property
     def config(self) -> PipelineConfig:
         return self.pipeline.config
 
     def index(self, data: str | Path | Dataset | Sequence[str | Path], split: str | None = None,
-              progress: Progress | None = None) -> Retriever:
+              progress: bool | Callable[[int], None] | None = None) -> Retriever:
         """Embed (what the store lacks) and index a gallery.
 
         Args:
             data: an image folder, a captions JSONL (file or folder), a GeoText json, a ``Dataset``, or a
                 list of image paths.
             split: the split of a captions JSONL (default: all).
-            progress: advanced by the number of images embedded.
+            progress: a callable advanced by the number of images embedded, True / False for a progress bar
+                on stderr or none; None (default): a bar when stderr is a terminal.
 
         Returns:
             self, so ``Retriever().index(folder).search(text)`` chains.
         """
+        self._open()
         if isinstance(data, Dataset):
             dataset = data
         elif isinstance(data, (str, Path)):
@@ -76,22 +79,39 @@ class Retriever:
         if not dataset.images:
             raise DataError(f"{data}: no images to index")
         self.dataset = dataset
-        self.gallery = self.pipeline.build_index(dataset.images, progress)
+        if callable(progress) or progress is False:
+            self.gallery = self.pipeline.build_index(dataset.images, progress or None)
+            return self
+        from ..progress import progress_bars
+
+        if progress is None and not sys.stderr.isatty():
+            self.gallery = self.pipeline.build_index(dataset.images)
+            return self
+        with progress_bars() as bars:
+            self.gallery = self.pipeline.build_index(dataset.images, bars("embed gallery", self.pipeline.pending_embeddings(dataset.images)))
         return self
 
+    def _open(self) -> None:
+        if self.closed:
+            raise DataError("this Retriever is closed: make a new one")
+
     def _gallery(self) -> GalleryIndex:
+        self._open()
         if self.gallery is None:
             raise DataError("no gallery indexed: call Retriever.index(...) first")
         return self.gallery
 
     @staticmethod
     def _texts(query: str | Sequence[str]) -> list[str]:
+        if not isinstance(query, (str, list, tuple)):
+            raise DataError(f"query {query!r}: a query must be a string or a list of strings")
         texts = [query] if isinstance(query, str) else list(query)
         if not texts:
             raise DataError("no query given")
         for text in texts:
             if not isinstance(text, str) or not text.strip():
-                raise DataError(f"query {text!r}: a query must be a non-empty text")
+                raise DataError(f"query {text!r}: a query must be a non-empty string")
+            check_text(text, "query")
         return texts
 
     def _k(self, k: int | None) -> int | None:
@@ -104,26 +124,33 @@ class Retriever:
         return self.pipeline.rank(self._gallery(), self._texts(queries), self._k(k), alpha)
 
     def search(self, query: str | Sequence[str], k: int | None = None,
-               alpha: float | None = None) -> list[Hit] | list[list[Hit]]:
+               alpha: float | None = None) -> SearchResult | list[SearchResult]:
         """Search the indexed gallery.
 
         Args:
             query: one text (returns its hits) or a list of texts (returns one list of hits per text).
-            k: hits per query (default ``top_k``, the candidates re-ranked with captions).
+            k: hits per query (default ``top_k``); the first ``top_k`` are re-ranked with captions, the rest
+                follow in coarse order.
             alpha: weight of the coarse score (default: the calibrated or configured one).
 
         Returns:
-            ``Hit`` objects best first (image id, coarse/caption/final scores, ranks, caption).
+            a ``SearchResult``: ``Hit`` objects best first (image id, file path, coarse/caption/final scores,
+            ranks, caption), with ``.fusion`` saying the alpha used and where it came from.
+
+        Example:
+            >>> hits = retriever.search("a river with a bridge", k=5)  # doctest: +SKIP
+            >>> hits[0].path, hits.fusion.describe()  # doctest: +SKIP
         """
         gallery = self._gallery()
         texts = self._texts(query)
         results = self.pipeline.results(gallery, self.pipeline.rank(gallery, texts, self._k(k), alpha), texts)
-        hits = [result.hits for result in results]
-        return hits[0] if isinstance(query, str) else hits
+        return results[0] if isinstance(query, str) else results
 
     def close(self) -> None:
-        """Close the stores and the captioner's clients."""
-        self.pipeline.close()
+        """Close the stores and the captioner's clients; the Retriever cannot be used afterwards."""
+        if not self.closed:
+            self.pipeline.close()
+        self.closed = True
 
     def __enter__(self) -> Retriever:
         return self
