@@ -14,8 +14,8 @@ from tests.conftest import assert_one_line_error, run_cli
 from cgrs.captioners import CAPTIONERS
 from cgrs.encoders import ENCODERS, RESCORERS
 from cgrs.errors import DataError, UnknownBackendError
-from cgrs.executors import EXECUTORS, validate_executor
-from cgrs.factory import build_index, config_sources, validate_config
+from cgrs.executors import EXECUTORS
+from cgrs.factory import build_index, validate_config
 from cgrs.index import INDEXES
 from cgrs.pipeline import Pipeline, PipelineConfig
 from cgrs.registry import Options, Registry, parse_key_values
@@ -26,7 +26,7 @@ ROLES = {"encoder": ENCODERS, "rescorer": RESCORERS, "index": INDEXES, "captione
 
 # (registry, spec, bad options, fragments of the one-line error): one bad option per backend
 BAD = [
-    (ENCODERS, "lite", {"bogus": 1}, ["encoder 'lite'", "unknown option 'bogus'", "known: device"]),
+    (ENCODERS, "lite", {"bogus": 1}, ["encoder 'lite'", "unknown option 'bogus'", "known: ", "device"]),
     (ENCODERS, "hf:some/model", {"dtype": "int8"}, ["encoder 'hf'", "dtype", "'float32', 'float16', 'bfloat16'", "'int8'"]),
     (ENCODERS, "geotext:model.pth", {"tokenizr": "bert"}, ["encoder 'geotext'", "unknown option 'tokenizr'", "tokenizer"]),
     (RESCORERS, "geotext-itm:model.pth", {"token_cache": -1}, ["rescorer 'geotext-itm'", "token_cache", "must be >= 0", "-1"]),
@@ -70,7 +70,7 @@ def test_a_bad_option_is_one_line_naming_backend_option_and_allowed_values(regis
 
 
 def test_create_with_a_misspelt_option_is_a_data_error_not_a_type_error():
-    with pytest.raises(DataError, match="encoder 'lite': unknown option 'bogus'; known: device"):
+    with pytest.raises(DataError, match="encoder 'lite': unknown option 'bogus'; known: .*device"):
         ENCODERS.create("lite", bogus=1)
 
 
@@ -81,8 +81,8 @@ def test_arguments_are_checked():
         ENCODERS.validate("hf")
     with pytest.raises(DataError, match="captioner 'transformers' needs"):
         CAPTIONERS.validate("transformers")
-    with pytest.raises(UnknownBackendError, match=r"unknown encoder backend 'clip'; known: .*lite.* \(from flag\)$"):
-        ENCODERS.validate("clip", source={"*": "flag"})
+    with pytest.raises(UnknownBackendError, match=r"unknown encoder backend 'clip'; known: .*lite.* \(from flags\)$"):
+        ENCODERS.validate("clip", source="flags")
 
 
 def test_text_values_of_flags_convert_to_the_declared_types():
@@ -118,9 +118,8 @@ def test_registry_without_a_model_passes_options_through():
 def test_validate_config_checks_every_role_before_anything_is_built(field, values, fragments):
     extra = {"rescorer": "geotext-itm:missing.pth"} if field == "rescorer_options" else {}
     cfg = PipelineConfig(**{field: values}, **extra)
-    check = validate_executor if field == "executor_options" else validate_config  # executors import the factory
     with pytest.raises(DataError) as err:
-        check(cfg)
+        validate_config(cfg, "Python")
     for fragment in [*fragments, "(from Python)"]:
         assert fragment in str(err.value)
     with pytest.raises(DataError):
@@ -132,23 +131,20 @@ def test_a_valid_config_passes_and_the_pipeline_device_reaches_the_options():
     validate_config(PipelineConfig(device="cpu", captioner="openai:gpt-4o", prompt="Describe it.",
                                    captioner_options={"concurrency": "4"}, index="faiss-hnsw",
                                    executor="ray", executor_options={"num_gpus": 1}))
-    assert validate_executor(PipelineConfig(executor="ray", executor_options={"num_gpus": "1"})) == {"num_gpus": 1.0}
-    with pytest.raises(DataError, match=r"encoder 'lite': unknown option 'colour' \(from Python\)"):
+    assert EXECUTORS.validate("ray", {"num_gpus": "1"}) == {"num_gpus": 1.0}
+    with pytest.raises(DataError, match=r"encoder 'lite': unknown option 'colour'"):
         validate_config(PipelineConfig(device="cpu", encoder_options={"colour": "red"}))
 
 
-def test_sources_name_the_config_file_and_the_flags(tmp_path):
+def test_sources_name_the_config_file_or_the_flags(tmp_path):
     path = tmp_path / "cgrs.toml"
     path.write_text('[pipeline]\ncaptioner = "retrieval"\n[pipeline.captioner_options]\nlines = 2\nrule = "nope"\n')
-    cfg = PipelineConfig.load(path)
-    assert config_sources(cfg)["captioner_options.rule"] == f"config file {path}"
     with pytest.raises(DataError, match=rf"option rule: .*'nope' \(from config file {path}\)"):
-        validate_config(cfg)
-    # a flag merged over the file's table: the flag's key is the flag's, the file's keys stay the file's
-    cfg = PipelineConfig.load(path, captioner_options={"lines": 2, "rule": "vote", "k": "five"})
-    with pytest.raises(DataError, match=r"option k: expected an integer, got 'five' \(from flag\)"):
-        validate_config(cfg)
-    assert config_sources(cfg)["captioner_options.lines"] == f"config file {path}"
+        PipelineConfig.load(path)
+    # a flag over the file's bad key fixes it; a bad flag is the flags' fault, the file's keys stay the file's
+    assert PipelineConfig.load(path, captioner_options={"rule": "vote"}).captioner_options == {"lines": 2, "rule": "vote"}
+    with pytest.raises(DataError, match=r"option k: expected an integer, got 'five' \(from flags\)"):
+        PipelineConfig.load(path, captioner_options={"rule": "vote", "k": "five"})
 
 
 # -- through the command line: exit 2, one line, before any image is read, no store written ---------------
@@ -171,18 +167,18 @@ CLI_CASES = [
     ("search-k-file", ["search", "boats"], '[pipeline.captioner_options]\nk = "five"\n',
      ["captioner 'retrieval' option k: expected an integer, got 'five'", "config file"]),
     ("caption-O-flag", ["caption", "--gallery-only", "-O", "k=five"], "",
-     ["captioner 'retrieval' option k: expected an integer, got 'five'", "(from flag)"]),
+     ["captioner 'retrieval' option k: expected an integer, got 'five'", "(from flags)"]),
     ("caption-openai-O-flag", ["caption", "--gallery-only", "--captioner", "openai:gpt-4o", "-O", "concurency=16"], "",
-     ["captioner 'openai': unknown option 'concurency'", "(from flag)", "concurrency"]),
+     ["captioner 'openai': unknown option 'concurency'", "(from flags)", "concurrency"]),
     ("caption-openai-file", ["caption", "--gallery-only"],
      'captioner = "openai:gpt-4o"\n[captioner_options]\nconcurency = 16\n',
      ["captioner 'openai': unknown option 'concurency'", "config file"]),
     ("index-encoder-file", ["index"], '[pipeline.encoder_options]\nbogus = 1\n',
      ["encoder 'lite': unknown option 'bogus'", "config file"]),
-    ("index-encoder-flag", ["index", "--encoder", "hf"], "", ["encoder 'hf' needs a hub id or local folder", "(from flag)"]),
+    ("index-encoder-flag", ["index", "--encoder", "hf"], "", ["encoder 'hf' needs a hub id or local folder", "(from flags)"]),
     ("index-hnsw-file", ["index", "--index", "faiss-hnsw"], '[pipeline.index_options]\nm = "many"\n',
      ["index 'faiss-hnsw' option m: expected an integer, got 'many'", "config file"]),
-    ("index-exact-flag", ["index", "--index", "exact:big"], "", ["index 'exact' takes no argument", "(from flag)"]),
+    ("index-exact-flag", ["index", "--index", "exact:big"], "", ["index 'exact' takes no argument", "(from flags)"]),
     ("index-executor-file", ["index", "--executor", "ray"], '[pipeline.executor_options]\nnum_gpu = 1\n',
      ["executor 'ray': unknown option 'num_gpu'", "config file"]),
     ("search-text-encoder-file", ["search", "boats"], '[pipeline.text_encoder_options]\nbatch_size = 0\n',
@@ -190,7 +186,7 @@ CLI_CASES = [
     ("search-rescorer-file", ["search", "boats", "--rescorer", "geotext-itm:x.pth"],
      '[pipeline.rescorer_options]\ntoken_cache = -1\n', ["rescorer 'geotext-itm' option token_cache: must be >= 0", "config file"]),
     ("search-unknown-backend-flag", ["search", "boats", "--captioner", "gpt"], "",
-     ["unknown captioner backend 'gpt'; known: ", "openai", "retrieval", "(from flag)"]),
+     ["unknown captioner backend 'gpt'; known: ", "openai", "retrieval", "(from flags)"]),
 ]
 
 
@@ -205,11 +201,11 @@ def test_cli_bad_option_exits_2_with_one_line_before_any_work(tmp_path, args, to
 
 # -- the trainers' fields: the same mechanism (config file, flags, --set) ----------------------------------
 @pytest.mark.parametrize("args, toml, fragments", [
-    (["--set", "epochs=five"], "", ["trainer 'lite' option epochs: expected an integer, got 'five' (from flag --set)"]),
-    (["--set", "epoch=5"], "", ["trainer 'lite': unknown option 'epoch' (from flag --set)", "epochs"]),
+    (["--set", "epochs=five"], "", ["trainer 'lite' option epochs: expected an integer, got 'five' (from flags)"]),
+    (["--set", "epoch=5"], "", ["trainer 'lite': unknown option 'epoch' (from flags)", "epochs"]),
     ([], "[train]\nlearning_rate = 0.1\n", ["trainer 'lite': unknown option 'learning_rate' (from config file", "lr"]),
     (["--model", "geotext", "--set", "model_config=3"], "", ["trainer 'geotext' option model_config: expected text"]),
-    (["--model", "clip"], "", ["unknown trainer backend 'clip'; known: geotext, lite (from flag --model)"]),
+    (["--model", "clip"], "", ["unknown trainer backend 'clip'", "geotext, lite", "--model"]),
 ])
 def test_train_fields_are_checked_before_training(tmp_path, args, toml, fragments):
     extra = ["--config", str(_config(tmp_path, toml))] if toml else []

@@ -127,11 +127,13 @@ class PipelineConfig(BaseModel):
         overrides = {k: v for k, v in overrides.items() if v is not None}
         merged = {**values, **{k: ({**values[k], **v} if isinstance(v, dict) and isinstance(values.get(k), dict) else v)
                                for k, v in overrides.items()}}
-        if path is not None:  # the file alone first, so that its errors name it
-            own = {k: ({o: x for o, x in v.items() if o not in overrides[k]} if isinstance(overrides.get(k), dict) else v)
-                   for k, v in values.items() if k not in overrides or isinstance(overrides[k], dict)}
-            _checked(cls, own, f"config file {path}")
-        return _checked(cls, merged, source if path is None or not overrides else f"{source} over config file {path}")
+        if path is None or not overrides:
+            return _checked(cls, merged, f"config file {path}" if path is not None else source)
+        try:
+            return _checked(cls, merged, f"config file {path}")
+        except DataError:
+            _checked(cls, overrides, source)  # the flags alone wrong: they are named
+            raise
 
 
 def _checked(cls: type[PipelineConfig], values: dict[str, Any], source: str) -> PipelineConfig:
