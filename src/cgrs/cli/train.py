@@ -46,7 +46,7 @@ def _config_values(path: Optional[Path], model: str) -> dict[str, Any]:
 def train(model: Annotated[str, typer.Option("--model", "-m", help="lite | geotext")] = "lite",
           data: Annotated[Optional[Path], typer.Option("--data", "-d", help="training data (lite: captions JSONL or folder; geotext: train.json)")] = None,
           output: Annotated[Optional[Path], typer.Option("--output", "-o", help="model folder to write")] = None,
-          config: Annotated[Optional[Path], typer.Option("--config", "-c", help="TOML with a \\[train] (or \\[train.<model>]) table of trainer fields")] = None,
+          config: Annotated[Optional[Path], typer.Option("--config", "-c", help="TOML with a [train] (or [train.<model>]) table of trainer fields")] = None,
           epochs: Annotated[Optional[int], typer.Option("--epochs", help="passes over the training data (default: the trainer's)")] = None,
           lr: Annotated[Optional[float], typer.Option("--lr", help="peak learning rate (default: the trainer's)")] = None,
           batch_size: Annotated[Optional[int], typer.Option("--batch-size", help="examples per step (default: the trainer's)")] = None,
