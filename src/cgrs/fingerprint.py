@@ -8,8 +8,14 @@ place gets a new id, a copied folder keeps its id); a hub id by the commit the h
 
 from __future__ import annotations
 
+import functools
 import hashlib
+import os
+import socket
 from pathlib import Path
+from urllib.parse import urlparse
+
+from .errors import ModelLoadError
 
 WEIGHT_SUFFIXES = (".safetensors", ".bin", ".pt", ".pth", ".ckpt", ".gguf", ".npy", ".onnx")
 CONFIG_FILES = ("config.json", "generation_config.json", "preprocessor_config.json", "processor_config.json",
@@ -94,3 +100,37 @@ def weights_fingerprint(source: str | Path, revision: str | None = None, loaded=
     if path.is_dir():
         return folder_digest(path)[:length]
     return hub_revision(str(source), revision, loaded) or f"unresolved-{revision or 'main'}"
+
+
+@functools.cache
+def hub_reachable(timeout: float = 3.0) -> bool:
+    """Whether the model hub (``HF_ENDPOINT``, else huggingface.co) answers a TCP connection; False under
+    ``HF_HUB_OFFLINE``. Asked once per process."""
+    if os.environ.get("HF_HUB_OFFLINE", "").strip().lower() in ("1", "true", "yes", "on"):
+        return False
+    host = urlparse(os.environ.get("HF_ENDPOINT", "https://huggingface.co")).hostname or "huggingface.co"
+    try:
+        socket.create_connection((host, 443), timeout=timeout).close()
+        return True
+    except OSError:
+        return False
+
+
+def require_hub_copy(source: str | Path, what: str, revision: str | None = None) -> None:
+    """Before loading ``source`` by a hub id: with the hub unreachable, switch this process to offline mode
+    (a copy in the local hub cache then loads at once, without transformers' retries) or, without such a
+    copy, fail at once saying so. A local file or folder passes."""
+    if Path(source).expanduser().exists() or hub_reachable():
+        return
+    os.environ["HF_HUB_OFFLINE"] = "1"
+    try:
+        from huggingface_hub import constants, try_to_load_from_cache
+
+        constants.HF_HUB_OFFLINE = True
+        cached = any(isinstance(try_to_load_from_cache(str(source), name, revision=revision), str)
+                     for name in ("config.json", "modules.json", "model_index.json"))
+    except Exception:  # not a valid repo id, or no huggingface_hub
+        cached = False
+    if not cached:
+        raise ModelLoadError(f"{what} {str(source)!r}: not a local file or folder, not in the local hub cache, and the "
+                             "model hub cannot be reached; download it where there is a network, or give a local folder")

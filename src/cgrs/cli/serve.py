@@ -25,9 +25,12 @@ def serve(flags: dict, data: dict,
           caption_gallery: Annotated[bool, typer.Option("--caption-gallery/--caption-on-demand", help="caption the whole gallery at start-up, or only each new query's top-k when it is asked")] = False,
           log_level: Annotated[str, typer.Option("--log-level", help="uvicorn log level")] = "info") -> None:
     """Serve the search API and page: models and the index load once, then answers are cached."""
-    import uvicorn
+    try:
+        import uvicorn
 
-    from ..server import ServiceLimits, create_app
+        from ..server import ServiceLimits, create_app
+    except ImportError as exc:
+        raise DataError(f"cgrs serve needs the server extra ({exc.name} is missing): pip install 'cgrs[server]'") from None
 
     check_range(port, "--port", low=1, high=65535)
     check_range(max_k, "--max-k", low=1)

@@ -69,7 +69,7 @@ def _ray():
         import ray
         import ray.data  # noqa: F401
     except ImportError as exc:  # pragma: no cover - ray is an optional dependency
-        raise ModelLoadError(f"the ray executor needs Ray Data: pip install 'ray[data]' ({exc})") from exc
+        raise ModelLoadError(f"the ray executor needs Ray Data: pip install 'cgrs[ray]' ({exc})") from exc
     return ray
 
 
