@@ -40,6 +40,8 @@ def test_sentence_relevance_normalises_case_and_punctuation(tmp_path, demo_dir):
     ('{"image": "x.jpg", "captions": "a", "split": "val"}', "field 'captions' must be list"),
     ('{"image": "x.jpg", "captions": [""], "split": "val"}', "non-empty list"),
     ('[1, 2]', "expected a JSON object"),
+    ('{"image": "x.jpg", "captions": ["a \\ud800 river"], "split": "val"}', "field 'captions' holds a lone surrogate"),
+    ('{"image": "x\\udfff.jpg", "captions": ["a river"], "split": "val"}', "field 'image' holds a lone surrogate"),
 ])
 def test_bad_jsonl_line_names_file_line_and_field(tmp_path, line, message):
     good = json.dumps({"image": "missing.jpg", "captions": ["a"], "split": "train"})
@@ -154,3 +156,53 @@ def test_geotext_without_records_or_with_a_repeated_image_id_is_refused(tmp_path
     record = {"image_id": "0001/a.jpg", "image": "a.jpg", "caption": ["a roof"]}
     with pytest.raises(DataError, match=r"test.json: record 2: field 'image_id': duplicate '0001/a.jpg' \(first in record 0\)"):
         read_geotext_json(_geotext_file(tmp_path, demo_dir, [record, record | {"image_id": "0002/a.jpg"}, record]))
+
+
+def test_a_lone_surrogate_in_a_geotext_record_or_a_queries_file_is_named(tmp_path, demo_dir):
+    record = {"image_id": "0001/a.jpg", "image": "a.jpg", "caption": ["a roof"]}
+    file = _geotext_file(tmp_path, demo_dir, [record, record | {"image_id": "0002/a.jpg", "caption": ["x \ud800"]}])
+    assert "\\ud800" in file.read_text()                      # json.dumps escapes it; json.loads gives it back
+    with pytest.raises(DataError, match=r"test.json: record 1: field 'caption' holds a lone surrogate"):
+        read_geotext_json(file)
+    queries = tmp_path / "q.txt"
+    queries.write_bytes(b"q_1\ta river \xed\xa0\x80 bridge\n")  # a surrogate encoded as UTF-8 bytes is not UTF-8
+    with pytest.raises(DataError, match="q.txt"):
+        read_queries_file(queries)
+
+
+def test_a_file_name_that_is_not_utf8_gets_an_escaped_id_and_keeps_its_path(tmp_path, demo_dir):
+    import os
+
+    from cgrs.data import content_hash, load_image
+    from cgrs.errors import ImageLoadError
+
+    image = next((demo_dir / "images").iterdir())
+    name = os.fsdecode(b"caf\xe9.jpg")                          # os.listdir's surrogate-escaped str
+    (tmp_path / name).write_bytes(image.read_bytes())
+    (tmp_path / os.fsdecode(b"bad\xff.jpg")).write_bytes(b"not a jpeg")
+    data = read_image_folder(tmp_path)
+    assert [i.image_id for i in data.images] == ["bad\\xff", "caf\\xe9"]
+    for item in data.images:
+        item.image_id.encode("utf-8")                           # valid text for stores, JSON and the server
+    assert data.images[1].path == tmp_path / name and content_hash(data.images[1].path) == content_hash(image)
+    assert load_image(data.images[1].path).size == load_image(image).size
+    with pytest.raises(ImageLoadError) as info:
+        load_image(data.images[0].path)
+    assert "bad\\xff.jpg" in str(info.value) and str(info.value).encode("utf-8")
+
+
+def test_gif_is_read_and_skipped_entries_are_counted_once(tmp_path, demo_dir, caplog):
+    import logging
+
+    from PIL import Image
+
+    Image.new("P", (8, 8), 3).save(tmp_path / "anim.gif")
+    (tmp_path / "still.jpg").write_bytes(next((demo_dir / "images").iterdir()).read_bytes())
+    (tmp_path / "album.jpg").mkdir()
+    (tmp_path / "old.png").symlink_to(tmp_path / "gone.png")
+    with caplog.at_level(logging.WARNING, logger="cgrs.data.readers"):
+        data = read_image_folder(tmp_path)
+    assert [i.image_id for i in data.images] == ["anim", "still"]
+    assert data.root == tmp_path and read_captions_jsonl(demo_dir, "val").root == demo_dir
+    [line] = [r.getMessage() for r in caplog.records]
+    assert f"skipped 2 entries of {tmp_path}" in line and "1 folder(s)" in line and "1 broken link(s)" in line

@@ -302,7 +302,7 @@ def corrupt_dataset(dataset: Dataset, corruption: Corruption, out_dir: str | Pat
                 corrupt_image(clean, corruption, key, seed).save(buffer, format="PNG")
                 data = buffer.getvalue()
             _write_atomic(path, data)
-        images.append(GalleryImage(image.image_id, path))
+        images.append(GalleryImage(image.image_id, path, image.platform))
         if progress:
             progress(1)
     return Dataset(f"{dataset.name}+{corruption.label}", images, dataset.queries, dataset.relevance,

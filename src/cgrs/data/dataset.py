@@ -12,10 +12,12 @@ from .images import content_hash
 
 @dataclass(frozen=True)
 class GalleryImage:
-    """One gallery image; ``image_id`` is unique within a dataset."""
+    """One gallery image; ``image_id`` is unique within a dataset; ``platform`` (drone / satellite / ground)
+    where the reader knows it."""
 
     image_id: str
     path: Path
+    platform: str | None = None
 
     @cached_property
     def key(self) -> str:
@@ -32,13 +34,15 @@ class Query:
 
 @dataclass
 class Dataset:
-    """Gallery + queries; ``relevance[protocol][i]`` is the set of image ids relevant to query i."""
+    """Gallery + queries; ``relevance[protocol][i]`` is the set of image ids relevant to query i; ``root``: the
+    folder image paths are relative to (an image's folder, for filters, is its path below it)."""
 
     name: str
     images: list[GalleryImage]
     queries: list[Query]
     relevance: dict[str, list[frozenset[str]]] = field(default_factory=dict)
     default_protocol: str | None = None
+    root: Path | None = None
 
     def __post_init__(self) -> None:
         ids = [image.image_id for image in self.images]
@@ -85,4 +89,5 @@ class Dataset:
             queries=[self.queries[i] for i in picks],
             relevance={p: [sets[i] & kept for i in picks] for p, sets in self.relevance.items()},
             default_protocol=self.default_protocol,
+            root=self.root,
         )

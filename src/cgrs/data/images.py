@@ -29,6 +29,11 @@ from ..errors import ImageLoadError
 MAX_PIXELS_ENV = "CGRS_MAX_IMAGE_PIXELS"
 
 
+def path_text(path: str | Path) -> str:
+    """``path`` as valid UTF-8 text: bytes of a name that are not UTF-8 as ``\\xNN`` escapes (for ids and messages)."""
+    return os.fsencode(path).decode("utf-8", "backslashreplace")
+
+
 def content_hash(path: Path) -> str:
     """SHA-256 of the file bytes: the same image under another name is the same key."""
     try:
@@ -38,9 +43,9 @@ def content_hash(path: Path) -> str:
                 digest.update(block)
         return digest.hexdigest()
     except FileNotFoundError as exc:
-        raise ImageLoadError(f"image file not found: {path}") from exc
+        raise ImageLoadError(f"image file not found: {path_text(path)}") from exc
     except OSError as exc:
-        raise ImageLoadError(f"cannot read image file {path}: {exc}") from exc
+        raise ImageLoadError(f"cannot read image file {path_text(path)}: {exc}") from exc
 
 
 def max_image_pixels() -> int | None:
@@ -82,20 +87,20 @@ def to_rgb8(image: Image.Image, name: str | Path = "image") -> Image.Image:
     elif mode == "I":
         values = np.asarray(image, dtype=np.int64)
         if values.size and (values.min() < 0 or values.max() > 65535):
-            raise ImageLoadError(f"cannot decode image {name}: 32-bit integer values {values.min()}..{values.max()} "
+            raise ImageLoadError(f"cannot decode image {path_text(name)}: 32-bit integer values {values.min()}..{values.max()} "
                                  "are outside 0..65535; save it as 8- or 16-bit")
         grey = np.rint(values * (255.0 / 65535.0))
     elif mode == "F":
         values = np.asarray(image, dtype=np.float64)
         if values.size and not np.isfinite(values).all():
-            raise ImageLoadError(f"cannot decode image {name}: float image with NaN or infinite values")
+            raise ImageLoadError(f"cannot decode image {path_text(name)}: float image with NaN or infinite values")
         low, high = (float(values.min()), float(values.max())) if values.size else (0.0, 0.0)
         if low >= 0.0 and high <= 1.0:
             grey = np.rint(values * 255.0)
         elif low >= 0.0 and high <= 255.0:
             grey = np.rint(values)
         else:
-            raise ImageLoadError(f"cannot decode image {name}: float values {low:g}..{high:g} fit neither 0..1 nor "
+            raise ImageLoadError(f"cannot decode image {path_text(name)}: float values {low:g}..{high:g} fit neither 0..1 nor "
                                  "0..255; save it as 8- or 16-bit")
     else:
         return image.convert("RGB")
@@ -119,11 +124,11 @@ def load_image(path: Path) -> Image.Image:
     except ImageLoadError:
         raise
     except FileNotFoundError as exc:
-        raise ImageLoadError(f"image file not found: {path}") from exc
+        raise ImageLoadError(f"image file not found: {path_text(path)}") from exc
     except Image.DecompressionBombError as exc:
         size = re.search(r"\((\d+) pixels\)", str(exc))
         allow = f"{MAX_PIXELS_ENV}={size.group(1)}" if size else f"{MAX_PIXELS_ENV} to its pixel count"
-        raise ImageLoadError(f"image {path}: {str(exc).rstrip('.')}; if the file is trusted, set {allow} "
+        raise ImageLoadError(f"image {path_text(path)}: {str(exc).rstrip('.')}; if the file is trusted, set {allow} "
                              "(0: no limit)") from exc
     except (UnidentifiedImageError, OSError, SyntaxError, ValueError, MemoryError) as exc:
-        raise ImageLoadError(f"cannot decode image {path}: {exc}") from exc
+        raise ImageLoadError(f"cannot decode image {path_text(path)}: {exc}") from exc

@@ -3,22 +3,26 @@
 from __future__ import annotations
 
 import json
+import logging
 import re
 import string
-from collections import defaultdict
-from pathlib import Path
+from collections import Counter, defaultdict
+from pathlib import Path, PurePosixPath
 from typing import Any, Iterator, Sequence
 
 from ..errors import DataError
 from ..io import load_json, read_text
 from ..registry import Options, Registry
 from .dataset import Dataset, GalleryImage, Query
+from .images import path_text
 
+log = logging.getLogger(__name__)
 READERS: Registry[Dataset] = Registry("dataset reader")
 
-IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp", ".webp")
+IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp", ".webp", ".gif")
 
 _SPACE = re.compile(r"\s+")
+_SURROGATE = re.compile("[\ud800-\udfff]")
 _PUNCT = str.maketrans({c: " " for c in string.punctuation})
 
 
@@ -34,6 +38,11 @@ def _require(record: dict[str, Any], name: str, kind: type | tuple[type, ...], w
     if not isinstance(value, kind):
         expected = kind.__name__ if isinstance(kind, type) else " or ".join(k.__name__ for k in kind)
         raise DataError(f"{where}: field {name!r} must be {expected}, got {type(value).__name__}")
+    for text in value if isinstance(value, list) else [value]:
+        # json.loads accepts "\ud800": a lone surrogate no later stage (tokenizer, store, server) can encode
+        if isinstance(text, str) and not text.isascii() and _SURROGATE.search(text):
+            raise DataError(f"{where}: field {name!r} holds a lone surrogate escape "
+                            f"({_SURROGATE.search(text).group()!r}), which is not text; fix the record")
     return value
 
 
@@ -154,21 +163,32 @@ def read_captions_jsonl(path: str | Path, split: str | None = None, check_files:
             sentence_rel.append(frozenset(by_sentence[normalize_sentence(caption)]))
             strict_rel.append(frozenset([image.image_id]))
     name = f"{root.name}:{split}" if split else root.name
-    return Dataset(name, images, queries, {"sentence": sentence_rel, "strict": strict_rel}, "strict")
-
-
-def read_captions_records(path: str | Path, split: str | None = None) -> list[tuple[GalleryImage, list[str]]]:
-    """(image, captions) pairs of a captions JSONL, e.g. the training split or a caption reference set."""
-    data = read_captions_jsonl(path, split)
-    by_image: dict[str, list[str]] = defaultdict(list)
-    for query in data.queries:
-        by_image[query.source_image].append(query.text)
-    return [(image, by_image[image.image_id]) for image in data.images]
+    return Dataset(name, images, queries, {"sentence": sentence_rel, "strict": strict_rel}, "strict", root)
 
 
 def building_id(image_id: str) -> str:
     """GeoText-1652 building id: the first 4 characters of ``image_id`` ("0839/image-43.jpeg" -> "0839")."""
     return image_id[:4]
+
+
+_PLATFORM_FOLDERS = {"drone": "drone", "satellite": "satellite", "street": "ground", "ground": "ground",
+                     "google": "ground"}
+
+
+def geotext_platform(rel: str) -> str | None:
+    """drone / satellite / ground from a GeoText-1652 (University-1652) image path, else None.
+
+    A folder named ``drone``, ``satellite``, ``street`` / ``ground`` / ``google`` (ground cameras) names it;
+    else the file naming: ``image-NN.jpeg`` is a drone frame, a file named after its building folder
+    (``0839/0839.jpg``) the satellite tile.
+    """
+    path = PurePosixPath(rel)
+    for part in path.parts[:-1]:
+        if part.lower() in _PLATFORM_FOLDERS:
+            return _PLATFORM_FOLDERS[part.lower()]
+    if re.fullmatch(r"image-\d+\.jpeg", path.name):
+        return "drone"
+    return "satellite" if len(path.parts) > 1 and path.stem == path.parts[-2] else None
 
 
 def building_labels(image_ids: Sequence[str], off_by_one: bool = False) -> list[str]:
@@ -201,6 +221,7 @@ def read_geotext_json(path: str | Path, image_root: str | Path | None = None, of
     """Read a GeoText-1652 test file: one record per image, ``caption`` a list of query texts.
 
     A query is relevant to every gallery image of its building (first 4 characters of ``image_id``).
+    Each image's platform comes from its path (``geotext_platform``).
     """
     file = Path(path)
     root = Path(image_root) if image_root else file.parent
@@ -229,7 +250,7 @@ def read_geotext_json(path: str | Path, image_root: str | Path | None = None, of
         image_path = root / rel
         if check_files:
             _check_file(image_path, where, "image")
-        images.append(GalleryImage(image_id, image_path))
+        images.append(GalleryImage(image_id, image_path, geotext_platform(rel)))
         for j, text in enumerate(texts):
             queries.append(Query(f"{image_id}#{j}", text, image_id))
     labels = dict(zip((i.image_id for i in images), building_labels([i.image_id for i in images], off_by_one)))
@@ -237,7 +258,7 @@ def read_geotext_json(path: str | Path, image_root: str | Path | None = None, of
     for image in images:
         by_building[labels[image.image_id]].add(image.image_id)
     relevance = [frozenset(by_building[labels[q.source_image]]) for q in queries]
-    return Dataset(file.stem, images, queries, {"building": relevance}, "building")
+    return Dataset(file.stem, images, queries, {"building": relevance}, "building", root)
 
 
 def read_queries_file(path: Path) -> list[Query]:
@@ -263,16 +284,31 @@ def read_queries_file(path: Path) -> list[Query]:
 @READERS.register("folder", "an image folder plus a queries file (q_00001<TAB>text); no relevance",
                   options=FolderReaderOptions, argument=None, detect=lambda path: path.is_dir())
 def read_image_folder(path: str | Path, queries: str | Path | None = None) -> Dataset:
-    """Every image file under ``path`` (id = file name without extension) and the queries file, if any."""
+    """Every image file under ``path`` and the queries file, if any.
+
+    An image's id is its path below ``path`` without the extension, as UTF-8 text: a byte of a file name
+    that is not UTF-8 becomes a ``\\xNN`` escape (``caf\\xe9`` for the bytes ``caf\\xe9.jpg``;
+    ``os.fsencode(name).decode("utf-8", "backslashreplace")``, reversible for names without a backslash),
+    while ``GalleryImage.path`` keeps the real file. Entries named like images that are not files (folders,
+    broken links) are skipped with one warning line.
+    """
     root = Path(path)
     if not root.is_dir():
         raise DataError(f"image folder not found: {root}")
-    files = sorted(p for p in root.rglob("*") if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file())
+    files, skipped = [], Counter()
+    for p in sorted(p for p in root.rglob("*") if p.suffix.lower() in IMAGE_SUFFIXES):
+        if p.is_file():
+            files.append(p)
+        else:
+            skipped["folder(s)" if p.is_dir() else "broken link(s) or special file(s)"] += 1
+    if skipped:
+        log.warning("skipped %d entries of %s named like images: %s", sum(skipped.values()), path_text(root),
+                    ", ".join(f"{n} {why}" for why, n in skipped.items()))
     if not files:
         raise DataError(f"{root}: no image files ({', '.join(IMAGE_SUFFIXES)})")
-    images = [GalleryImage(p.relative_to(root).with_suffix("").as_posix(), p) for p in files]
+    images = [GalleryImage(path_text(p.relative_to(root).with_suffix("").as_posix()), p) for p in files]
     query_list = read_queries_file(Path(queries)) if queries else []
-    return Dataset(root.name, images, query_list, {}, None)
+    return Dataset(root.name, images, query_list, {}, None, root)
 
 
 def open_dataset(path: str | Path, split: str | None = None, queries: str | Path | None = None,
