@@ -190,7 +190,8 @@ def test_bad_filters_name_the_parameter():
     for strings, name in [({"near": "48.1"}, "near"), ({"--bbox": "1,2,3,x"}, "--bbox"), ({"within": "0", "near": "1,2"}, "within"),
                           ({"near": "1,2"}, "near"), ({"after": "yesterday"}, "after"), ({"platform": "uav"}, "platform"),
                           ({"before": "2024-01-01", "after": "2024-02-01"}, "before"), ({"folder": "../up"}, "folder"),
-                          ({"min-score": "inf"}, "min-score"), ({"colour": "red"}, "colour")]:
+                          ({"min-score": "inf"}, "min-score"), ({"colour": "red"}, "colour"),
+                          ({"bbox": "1,20,3,10"}, "bbox"), ({"near": "91,0", "within": "1"}, "near")]:
         with pytest.raises(DataError) as info:
             parse_where(**strings)
         assert str(info.value).startswith(name) or repr(name) in str(info.value), (strings, str(info.value))

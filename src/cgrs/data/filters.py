@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from datetime import date, datetime, time, timedelta, timezone
 from pathlib import PurePosixPath
+from typing import Annotated, Any, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, ValidationInfo, field_validator
@@ -18,6 +19,8 @@ from ..errors import DataError
 from .metadata import PLATFORMS, GalleryMeta
 
 EARTH_RADIUS_KM = 6371.0088
+Lat = Annotated[float, Field(ge=-90, le=90)]
+Lon = Annotated[float, Field(ge=-180, le=180)]
 
 
 def haversine_km(lat: np.ndarray, lon: np.ndarray, lat0: float, lon0: float) -> np.ndarray:
@@ -49,21 +52,14 @@ class Where(BaseModel):
 
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True)
 
-    near: tuple[float, float] | None = None
+    near: tuple[Lat, Lon] | None = None
     within_km: float | None = Field(None, gt=0, validate_default=True)
-    bbox: tuple[float, float, float, float] | None = None
+    bbox: tuple[Lon, Lat, Lon, Lat] | None = None
     after: date | datetime | None = None
     before: date | datetime | None = None
     folder: str | None = None
-    platform: str | None = None
+    platform: Literal["drone", "satellite", "ground"] | None = None
     min_score: float | None = None
-
-    @field_validator("near")
-    @classmethod
-    def _near(cls, near: tuple[float, float] | None) -> tuple[float, float] | None:
-        if near and not (abs(near[0]) <= 90 and abs(near[1]) <= 180):
-            raise ValueError("expected LAT,LON with latitude in -90..90 and longitude in -180..180")
-        return near
 
     @field_validator("within_km")
     @classmethod
@@ -72,21 +68,16 @@ class Where(BaseModel):
             raise ValueError("near and within_km go together: give both")
         return within
 
-    @field_validator("bbox")
+    @field_validator("bbox", "before")
     @classmethod
-    def _bbox(cls, box: tuple[float, float, float, float] | None) -> tuple[float, float, float, float] | None:
-        if box and not (all(abs(v) <= 180 for v in box[::2]) and -90 <= box[1] <= box[3] <= 90):
-            raise ValueError("expected MIN_LON,MIN_LAT,MAX_LON,MAX_LAT with longitudes in -180..180 and "
-                             "-90 <= MIN_LAT <= MAX_LAT <= 90")
-        return box
-
-    @field_validator("before")
-    @classmethod
-    def _order(cls, before: date | None, info: ValidationInfo) -> date | None:
+    def _not_empty(cls, value: Any, info: ValidationInfo) -> Any:
+        """A box or a time span that no image can lie in is a mistake, not an empty result."""
         after = info.data.get("after")
-        if before is not None and after is not None and _instant(before, end=True) < _instant(after):
+        if info.field_name == "bbox" and value and value[1] > value[3]:
+            raise ValueError("MIN_LAT is above MAX_LAT")
+        if info.field_name == "before" and value is not None and after is not None and _instant(value, True) < _instant(after):
             raise ValueError("before is earlier than after: no time can match")
-        return before
+        return value
 
     @field_validator("folder")
     @classmethod
@@ -98,13 +89,6 @@ class Where(BaseModel):
             raise ValueError("a folder below the gallery root, without '..'")
         return "/".join(parts)
 
-    @field_validator("platform")
-    @classmethod
-    def _platform(cls, platform: str | None) -> str | None:
-        if platform is not None and platform.strip().lower() not in PLATFORMS:
-            raise ValueError(f"one of {', '.join(PLATFORMS)}")
-        return platform and platform.strip().lower()
-
     def mask(self, meta: GalleryMeta) -> tuple[np.ndarray | None, int]:
         """The rows that pass every row filter (None when none is set) and how many rows lack the metadata
         a place, time or platform filter asked for (they never pass)."""
@@ -114,8 +98,11 @@ class Where(BaseModel):
         lacking = np.zeros(len(meta.lat), dtype=bool)
         if self.near is not None or self.bbox is not None:
             lacking |= np.isnan(meta.lat)
-        if self.near is not None:
-            keep &= haversine_km(meta.lat, meta.lon, *self.near) <= self.within_km
+        if self.near is not None:   # only rows within reach in latitude alone can be within reach at all
+            rows = np.flatnonzero(np.abs(meta.lat - self.near[0]) <= np.degrees(self.within_km / EARTH_RADIUS_KM))
+            near = np.zeros_like(keep)
+            near[rows] = haversine_km(meta.lat[rows], meta.lon[rows], *self.near) <= self.within_km
+            keep &= near
         if self.bbox is not None:
             min_lon, min_lat, max_lon, max_lat = self.bbox
             east, west = meta.lon >= min_lon, meta.lon <= max_lon
@@ -156,7 +143,7 @@ def parse_where(**strings: str | None) -> Where:
             raise DataError(f"unknown filter {key!r}; allowed: near, within, bbox, after, before, folder, platform, "
                             "min_score")
         given[field] = key
-        values[field] = str(text).strip()
+        values[field] = str(text).strip().lower() if field == "platform" else str(text).strip()
         if field in _COUNTS:
             values[field] = values[field].split(",")
             if len(values[field]) != _COUNTS[field][0]:

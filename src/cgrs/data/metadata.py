@@ -51,6 +51,9 @@ class ImageMeta:
     platform: str | None = None
 
 
+_NONE = ImageMeta()
+
+
 def _text(value: Any) -> str:
     return (value.decode("latin-1") if isinstance(value, bytes) else str(value)).strip("\x00 ")
 
@@ -103,7 +106,7 @@ def read_meta(path: Path) -> ImageMeta:
             warnings.simplefilter("ignore")   # PIL warns of each corrupt EXIF block: here it is just absent
             exif, size = image.getexif(), image.size
     except Exception:  # noqa: BLE001 - not an image PIL can open: no metadata (decoding reports it)
-        return ImageMeta()
+        return _NONE
     lat, lon, alt = _attempt(_place, exif, size) or (None, None, None)
     make = _attempt(lambda: _text(exif.get(0x010F, "")).lower()) or ""
     return ImageMeta(lat, lon, alt, _attempt(_taken_at, exif),
@@ -197,28 +200,22 @@ class GalleryMeta:
     @classmethod
     def build(cls, images: Sequence[GalleryImage], metas: Mapping[str, ImageMeta], root: Path | None) -> GalleryMeta:
         """From the gallery, its stored metadata (``MetadataStore.get_many``) and the dataset root."""
-        n = len(images)
-        values = np.full((4, n), np.nan)
-        folder = np.full(n, -1, dtype=np.int32)
-        platform = np.full(n, -1, dtype=np.int8)
+        rows = [metas.get(image.key, _NONE) for image in images]
+        utc = timezone.utc
+        taken = [t and (t if t.tzinfo else t.replace(tzinfo=utc)).timestamp() for t in (m.taken_at for m in rows)]
+        codes = {name: i for i, name in enumerate(PLATFORMS)}
+        platform = [codes.get(image.platform or meta.platform, -1) for image, meta in zip(images, rows)]
         names: dict[str, int] = {}
         by_dir: dict[str, int] = {}
-        for row, image in enumerate(images):
-            meta = metas.get(image.key, ImageMeta())
-            if meta.lat is not None:
-                values[0:2, row] = meta.lat, meta.lon
-            if meta.alt is not None:
-                values[2, row] = meta.alt
-            if meta.taken_at is not None:
-                taken = meta.taken_at
-                values[3, row] = (taken if taken.tzinfo else taken.replace(tzinfo=timezone.utc)).timestamp()
-            kind = image.platform or meta.platform
-            platform[row] = PLATFORMS.index(kind) if kind in PLATFORMS else -1
-            parent = os.path.dirname(image.path)
+        folder = []
+        for image in images:
+            parent = str(image.path).rpartition(os.sep)[0]
             if parent not in by_dir:
                 by_dir[parent] = _folder_code(parent, root, names)
-            folder[row] = by_dir[parent]
-        return cls(values[0], values[1], values[2], values[3], tuple(names), folder, platform)
+            folder.append(by_dir[parent])
+        return cls(*(np.array([getattr(m, f) for m in rows], dtype=float) for f in ("lat", "lon", "alt")),
+                   np.array(taken, dtype=float), tuple(names), np.array(folder, dtype=np.int32),
+                   np.array(platform, dtype=np.int8))
 
 
 def _folder_code(parent: str, root: Path | None, names: dict[str, int]) -> int:

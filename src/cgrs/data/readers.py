@@ -81,11 +81,6 @@ def _check_file(path: Path, where: str, field: str) -> None:
         raise DataError(f"{where}: field {field!r}: image file not found: {path}")
 
 
-def find_captions_file(root: Path) -> Path:
-    root = Path(root)
-    return root / "captions.jsonl" if root.is_dir() else root
-
-
 class CaptionsReaderOptions(Options):
     """Options of the ``captions-jsonl`` reader."""
 
@@ -123,7 +118,7 @@ def read_captions_jsonl(path: str | Path, split: str | None = None, check_files:
     gallery image whose captions contain the normalised query sentence) and ``strict`` (only the
     query's own image).
     """
-    file = find_captions_file(Path(path))
+    file = Path(path) / "captions.jsonl" if Path(path).is_dir() else Path(path)
     root = file.parent
     images: list[GalleryImage] = []
     captions: list[list[str]] = []
