@@ -134,7 +134,8 @@ class MetadataStore:
                     try:
                         row = json.loads(raw)
                         key, taken = row.pop("key"), row.pop("taken_at", None)
-                        self._rows[key] = ImageMeta(**row, taken_at=taken and datetime.fromisoformat(taken))
+                        self._rows[key] = ImageMeta(**row, taken_at=taken and datetime.fromisoformat(taken)) \
+                            if row or taken else _NONE   # most images say nothing: one shared record
                     except (ValueError, TypeError, KeyError, AttributeError):
                         continue
         except OSError:  # none yet, or unreadable: every image is read (again)
