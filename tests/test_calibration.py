@@ -16,11 +16,11 @@ from cgrs.fusion.calibration import (
     CALIBRATION_FILE,
     PAPER_ALPHA,
     CalibrationResult,
+    assign_folds,
     calibration_key,
     resolve_fusion,
     write_calibration,
 )
-from cgrs.fusion.calibration import assign_folds
 from cgrs.pipeline import PipelineConfig
 
 

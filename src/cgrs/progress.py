@@ -11,7 +11,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 WIDE = 1 << 16  # the width of redirected output: lines are never cut or wrapped
 # User and model text is data: this console reads no markup.
-console = Console(stderr=True, markup=False, highlight=False, soft_wrap=True, width=None if sys.stderr.isatty() else WIDE)
+console = Console(stderr=True, markup=False, emoji=False, highlight=False, soft_wrap=True, width=None if sys.stderr.isatty() else WIDE)
 
 
 def _columns() -> tuple:

@@ -22,7 +22,7 @@ from ..errors import DataError, check_text
 from ..progress import WIDE, console, progress_bars, stage_progress  # noqa: F401  (the commands take them from here)
 
 # User and model text is data: no console reads markup. Piped or redirected output keeps its full width.
-out = Console(markup=False, highlight=False, soft_wrap=True, width=None if sys.stdout.isatty() else WIDE)
+out = Console(markup=False, emoji=False, highlight=False, soft_wrap=True, width=None if sys.stdout.isatty() else WIDE)
 
 ConfigOpt = Annotated[Optional[Path], typer.Option("--config", "-c", help="TOML config file (top level or a [pipeline] table; relative paths are the file's); flags override its values")]
 CacheOpt = Annotated[Optional[Path], typer.Option("--cache-dir", help="where the embedding and caption stores live (default: CGRS_CACHE_DIR, else the user cache folder, e.g. ~/.cache/cgrs)")]

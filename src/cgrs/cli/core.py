@@ -10,6 +10,7 @@ from typing import Annotated, Optional
 import typer
 from rich.table import Table
 
+from ..errors import DataError
 from ..pipeline import Pipeline
 from ..pipeline import evaluate as run_evaluate
 from ..pipeline import sweep_alpha as run_sweep
@@ -59,7 +60,8 @@ MAX_SWEEP_STEPS = 1001  # alphas 0, 0.001, ..., 1: finer than any difference rec
 def _gallery(pipe: Pipeline, dataset):
     """The dataset's gallery embedded (what the store lacks) and indexed, with a progress bar."""
     with progress_bars() as bars:
-        return pipe.build_index(dataset.images, bars("embed gallery", pipe.pending_embeddings(dataset.images)))
+        return pipe.build_index(dataset.images, bars("embed gallery", pipe.pending_embeddings(dataset.images)),
+                                root=dataset.root)
 
 
 @app.command()
@@ -170,20 +172,47 @@ def caption(config: ConfigOpt = None, data: DataOpt = None, split: SplitOpt = No
         raise typer.Exit(1)
 
 
+FILTERS = {"near": "LAT,LON: only images taken within --within KM of this point (EXIF GPS)",
+           "within": "KM: the radius of --near", "bbox": "MIN_LON,MIN_LAT,MAX_LON,MAX_LAT: only images inside this box "
+           "(MIN_LON > MAX_LON crosses the antimeridian)", "after": "DATE or DATETIME (ISO): only images taken then or later",
+           "before": "DATE or DATETIME (ISO): only images taken then or earlier", "folder": "SUBPATH: only images in this "
+           "folder of the gallery (and below)", "platform": "drone | satellite | ground", "min_score": "X: only hits "
+           "whose final score (coarse beyond the re-ranked top-k) is at least X"}
+
+
 @app.command()
 @pipeline_flags
 @data_flags
 def search(flags: dict, data: dict,
-           texts: Annotated[list[str], typer.Argument(help="one or more queries (each a quoted text)", metavar="TEXT...")],
+           texts: Annotated[Optional[list[str]], typer.Argument(help="one or more queries (each a quoted text); none with --image", metavar="[TEXT]...")] = None,
            k: Annotated[int, typer.Option("-k", "--k", help="results per query (the first --top-k are re-ranked with captions, the rest follow in coarse order)")] = 10,
-           as_json: Annotated[bool, typer.Option("--json", help="print the results as JSON (one object per query; a list when several)")] = False) -> None:
-    """Search the gallery for one or more texts: each hit's file, coarse and final scores, ranks and caption."""
+           as_json: Annotated[bool, typer.Option("--json", help="print the results as JSON (one object per query; a list when several)")] = False,
+           image: Annotated[Optional[str], typer.Option("--image", help="search by an example image (a file, or a gallery image id); with TEXT, the normalised sum of both embeddings")] = None,
+           near: Annotated[Optional[str], typer.Option("--near", help=FILTERS["near"])] = None,
+           within: Annotated[Optional[str], typer.Option("--within", help=FILTERS["within"])] = None,
+           bbox: Annotated[Optional[str], typer.Option("--bbox", help=FILTERS["bbox"])] = None,
+           after: Annotated[Optional[str], typer.Option("--after", help=FILTERS["after"])] = None,
+           before: Annotated[Optional[str], typer.Option("--before", help=FILTERS["before"])] = None,
+           folder: Annotated[Optional[str], typer.Option("--folder", help=FILTERS["folder"])] = None,
+           platform: Annotated[Optional[str], typer.Option("--platform", help=FILTERS["platform"])] = None,
+           min_score: Annotated[Optional[str], typer.Option("--min-score", help=FILTERS["min_score"])] = None,
+           dedupe: Annotated[Optional[float], typer.Option("--dedupe", help="hide hits whose image embedding is within this cosine of a better hit (e.g. 0.95: overlapping drone frames)")] = None) -> None:
+    """Search the gallery for one or more texts (or an example image): each hit's file, coarse and final
+    scores, ranks and caption, filtered by place, time and folder where asked."""
+    from ..data.filters import parse_where
+
+    texts = texts or []
+    if not texts and image is None:
+        raise DataError("give a query TEXT, or --image FILE")
     for text in texts:
         check_query_text(text)
     check_range(k, "-k", low=1)
+    check_range(dedupe, "--dedupe", low=-1, high=1)
+    where = parse_where(**{"--near": near, "--within": within, "--bbox": bbox, "--after": after, "--before": before,
+                           "--folder": folder, "--platform": platform, "--min-score": min_score})
     pipe = open_pipeline(flags)
     gallery = _gallery(pipe, load_dataset(data))
-    results = pipe.search(gallery, texts, k)
+    results = pipe.search(gallery, texts, k, where=where, image=image, dedupe=dedupe)
     if as_json:
         answers = [result.as_dict() for result in results]
         out.print_json(json.dumps(answers[0] if len(answers) == 1 else answers))
@@ -205,8 +234,11 @@ def _print_hits(result, top_k: int, k: int) -> None:
                       "-" if hit.caption_score is None else f"{hit.caption_score:.3f}",
                       "-" if hit.final_score is None else f"{hit.final_score:.3f}", (hit.caption or "").strip().split("\n")[0])
     out.print(table)
-    if len(hits) < k:
-        out.print(f"{len(hits)} of the {k} results asked for: the gallery holds no more")
+    notes = [f"{len(hits)} of the {k} results asked for: no more images pass" if len(hits) < k else "",
+             f"{result.hidden} near-duplicates hidden" if result.hidden else "",
+             f"{result.without_meta} images lack the metadata the filters ask for" if result.without_meta else ""]
+    if any(notes):
+        out.print("; ".join(n for n in notes if n))
 
 
 def _ks(ks: str) -> tuple[int, ...]:

@@ -132,7 +132,8 @@ def restrict(dataset, image_ids: Sequence[str], name: str):
                         "(a captions JSONL split)")
     picks = [i for i, q in enumerate(dataset.queries) if q.source_image in keep]
     return Dataset(name, [image for image in dataset.images if image.image_id in keep], [dataset.queries[i] for i in picks],
-                   {p: [sets[i] & keep for i in picks] for p, sets in dataset.relevance.items()}, dataset.default_protocol)
+                   {p: [sets[i] & keep for i in picks] for p, sets in dataset.relevance.items()}, dataset.default_protocol,
+                   dataset.root)
 
 
 # -- fitting -----------------------------------------------------------------------------------------------

@@ -16,8 +16,12 @@ import numpy as np
 
 from ..captioners import Captioner, CaptionRunReport, CaptionStore
 from ..data.dataset import GalleryImage
+from ..data.filters import Where
+from ..data.images import content_hash
 from ..data.loader import load_images
+from ..data.metadata import METADATA_FILE, GalleryMeta, ImageMeta, MetadataStore
 from ..encoders import DualEncoder, Rescorer
+from ..errors import DataError
 from ..factory import (
     build_captioner,
     build_encoder,
@@ -40,12 +44,14 @@ Progress = Callable[[int], None]
 
 class SearchResult(list):
     """One query's hits in final order (a list of ``Hit``), with the fusion that ranked them (``fusion``:
-    alpha, normalisation and where the alpha came from) and the per-query time of each step."""
+    alpha, normalisation and where the alpha came from), the per-query time of each step, how many
+    near-duplicates were hidden and how many gallery images lacked the metadata a filter asked for."""
 
     def __init__(self, query: str, hits: Sequence[Hit], fusion: FusionSettings | None = None,
                  timings_ms: dict[str, float] | None = None) -> None:
         super().__init__(hits)
         self.query, self.fusion, self.timings_ms = query, fusion, dict(timings_ms or {})
+        self.hidden = self.without_meta = 0
 
     @property
     def hits(self) -> list[Hit]:
@@ -56,21 +62,31 @@ class SearchResult(list):
         return {"query": self.query, "alpha": fusion.alpha if fusion else None,
                 "alpha_source": fusion.source if fusion else None,
                 "normalization": fusion.normalization if fusion else None,
+                "hidden_duplicates": self.hidden, "without_metadata": self.without_meta,
                 "hits": [hit.as_dict() for hit in self[:limit]], "timings_ms": self.timings_ms}
 
 
 class GalleryIndex:
-    """A gallery's embeddings behind a VectorIndex; row i is ``images[i]``."""
+    """A gallery's embeddings behind a VectorIndex; row i is ``images[i]``; ``metas`` its stored metadata
+    by content hash, ``root`` the folder the dataset was read from (for folder filters)."""
 
-    def __init__(self, images: list[GalleryImage], vectors: np.ndarray, index: VectorIndex) -> None:
+    def __init__(self, images: list[GalleryImage], vectors: np.ndarray, index: VectorIndex,
+                 metas: dict[str, ImageMeta] | None = None, root: Path | None = None) -> None:
         self.images = images
         self.vectors = vectors
         self.index = index
+        self.metas = metas or {}
+        self.root = root
         self.ids = [image.image_id for image in images]
         self.row_of = {image_id: i for i, image_id in enumerate(self.ids)}
 
     def __len__(self) -> int:
         return len(self.images)
+
+    @cached_property
+    def meta(self) -> GalleryMeta:
+        """The metadata as arrays, one row per image (what a ``Where`` masks)."""
+        return GalleryMeta.build(self.images, self.metas, self.root)
 
 
 class Pipeline:
@@ -158,17 +174,38 @@ class Pipeline:
     def pending_embeddings(self, images: Sequence[GalleryImage]) -> int:
         return len(self.embedding_store.missing(image.key for image in images))
 
-    def build_index(self, images: Sequence[GalleryImage], progress: Progress | None = None) -> GalleryIndex:
-        """Embed (through the executor) and index the gallery; an approximate index over a large gallery
-        is saved beside the embeddings and reused by later runs."""
+    @cached_property
+    def metadata_store(self) -> MetadataStore:
+        return MetadataStore(self.config.cache_dir / METADATA_FILE)
+
+    def build_index(self, images: Sequence[GalleryImage], progress: Progress | None = None,
+                    root: Path | None = None) -> GalleryIndex:
+        """Embed (through the executor) and index the gallery, and read each image's metadata once (place,
+        time: ``cgrs.data.metadata``); an approximate index over a large gallery is saved beside the
+        embeddings and reused by later runs. ``root``: the dataset's folder (folder filters)."""
         from ..index import build_cached, gallery_fingerprint
 
         vectors = self.embed_gallery(images, progress)
         index = build_index(self.config)
-        store = self.embedding_store
-        build_cached(index, vectors, store.dir / "indexes", gallery_fingerprint([image.key for image in images]),
+        keys = [image.key for image in images]
+        build_cached(index, vectors, self.embedding_store.dir / "indexes", gallery_fingerprint(keys),
                      self.config.index, self.config.index_options)
-        return GalleryIndex(list(images), vectors, index)
+        self.metadata_store.fill(images)
+        return GalleryIndex(list(images), vectors, index, self.metadata_store.get_many(keys), root)
+
+    def example_vector(self, gallery: GalleryIndex, image: str | Path) -> np.ndarray:
+        """The stage-1 embedding of an example image: a gallery image id, or an image file (stored or
+        embedded now)."""
+        if isinstance(image, str) and image in gallery.row_of:
+            return np.asarray(gallery.vectors[gallery.row_of[image]], np.float32)
+        path = Path(image)
+        if not path.is_file():
+            raise DataError(f"example image {image}: neither a gallery image id nor a file")
+        key = content_hash(path)
+        row = next((i for i, im in enumerate(gallery.images) if im.key == key), None)
+        if row is not None:
+            return np.asarray(gallery.vectors[row], np.float32)
+        return self.encoder.encode_images(load_images([GalleryImage(path.name, path)], self.config.workers))[0]
 
     def encode_queries(self, texts: Sequence[str]) -> np.ndarray:
         return self.encoder.encode_texts(list(texts))
@@ -302,7 +339,8 @@ class Pipeline:
         return cand
 
     def rank(self, gallery: GalleryIndex, texts: Sequence[str], k: int | None = None, alpha: float | None = None,
-             progress: Progress | None = None, mask: np.ndarray | None = None) -> Ranked:
+             progress: Progress | None = None, mask: np.ndarray | None = None,
+             query_vectors: np.ndarray | None = None) -> Ranked:
         """Both stages for each text: candidates, caption scores, fusion, final order (the top ``top_k``
         re-ranked, the rest of the ``k`` in coarse order).
 
@@ -310,7 +348,7 @@ class Pipeline:
             >>> ranked = pipeline.rank(gallery, ["a river with a bridge"], k=10)  # doctest: +SKIP
             >>> ranked.rows[0][:3]  # gallery rows, best first  # doctest: +SKIP
         """
-        cand = self.candidates(gallery, texts, k, progress=progress, mask=mask)
+        cand = self.candidates(gallery, texts, k, progress=progress, mask=mask, query_vectors=query_vectors)
         fusion = self.fusion_settings(alpha)
         t = time.perf_counter()
         ranked = rank_candidates(cand, fusion.alpha, fusion.normalization)
@@ -319,25 +357,80 @@ class Pipeline:
         return ranked
 
     def results(self, gallery: GalleryIndex, ranked: Ranked, texts: Sequence[str]) -> list[SearchResult]:
-        """``SearchResult`` views of a ranking: every hit with its file and its stored caption."""
+        """``SearchResult`` views of a ranking: every hit with its file, metadata and stored caption."""
         out = []
         for q, text in enumerate(texts):
             images = [gallery.images[r] for r in ranked.rows[q].tolist()]
             hits = ranked.hits(q, gallery.ids, self.captions_for(images))
             for hit, image in zip(hits, images):
+                meta = gallery.metas.get(image.key)
                 hit.path = str(Path(image.path).resolve())
+                hit.platform = image.platform or (meta and meta.platform)
+                if meta is not None:
+                    hit.lat, hit.lon = meta.lat, meta.lon
+                    hit.taken_at = meta.taken_at.isoformat() if meta.taken_at else None
             out.append(SearchResult(text, hits, ranked.fusion, ranked.timings_ms))
         return out
 
-    def search(self, gallery: GalleryIndex, texts: str | Sequence[str], k: int | None = None,
-               alpha: float | None = None) -> list[SearchResult]:
+    def search(self, gallery: GalleryIndex, texts: str | Sequence[str] | None, k: int | None = None,
+               alpha: float | None = None, *, where: Where | None = None, image: str | Path | None = None,
+               dedupe: float | None = None) -> list[SearchResult]:
         """Both stages for each query text (one string is one query); captions missing from the store are
-        made first. Returns one ``SearchResult`` per text, hits best first."""
-        texts = [texts] if isinstance(texts, str) else list(texts)
-        return self.results(gallery, self.rank(gallery, texts, k, alpha), texts)
+        made first. Returns one ``SearchResult`` per text, hits best first.
+
+        Args:
+            gallery: the built gallery index.
+            texts: the query texts (None or empty with ``image``: search by the example alone).
+            k: hits per query (default ``top_k``): the first ``top_k`` re-ranked, the rest in coarse order.
+            alpha: weight of the coarse score (default: explicit, calibrated or the paper's).
+            where: filters (place, time, folder, platform) applied to the gallery rows before the top-k,
+                and ``min_score`` applied to the fused scores.
+            image: an example image (gallery id or file): alone, its embedding is the query (no captions
+                to fuse: coarse order); with texts, each query vector is the normalised sum of the text's
+                and the image's embeddings, and captions fuse with the text as usual.
+            dedupe: hide a hit whose stage-1 cosine with a better hit is at least this (near-duplicate
+                frames); ``SearchResult.hidden`` counts them.
+        """
+        texts = [texts] if isinstance(texts, str) else list(texts or [])
+        mask, without = where.mask(gallery.meta) if where is not None else (None, 0)
+        k = k or self.config.top_k
+        depth = k if dedupe is None else min(len(gallery), 4 * k)  # room to fill k after hiding duplicates
+        vectors = None
+        if image is not None:
+            example = self.example_vector(gallery, image)
+            vectors = example[None] if not texts else self.encode_queries(texts) + example
+            vectors = vectors / np.maximum(np.linalg.norm(vectors, axis=1, keepdims=True), 1e-12)
+        if texts:
+            ranked = self.rank(gallery, texts, depth, alpha, mask=mask, query_vectors=vectors)
+        else:  # an example image alone: no text to compare captions with, so the coarse order
+            texts = [f"image {Path(str(image)).name}"]
+            cand = self.candidates(gallery, texts, depth, captions=False, query_vectors=vectors, mask=mask)
+            cand.caption = np.full(cand.rows.shape, MISSING_CAPTION_SCORE, np.float32)
+            ranked = rank_candidates(cand, 1.0, "none")
+            ranked.fusion = FusionSettings(1.0, "none", "search by example image: no query text for the captions")
+        results = self.results(gallery, ranked, texts)
+        for result in results:
+            kept = [h for h in result if where is None or where.min_score is None
+                    or (h.coarse_score if h.final_score is None else h.final_score) >= where.min_score]
+            shown = _distinct(kept, gallery, dedupe) if dedupe is not None else kept
+            result.hidden, result.without_meta = len(kept) - len(shown), without
+            result[:] = shown[:k]
+        return results
 
     def close(self) -> None:
         if "caption_store" in self.__dict__:
             self.caption_store.close()
         if "captioner" in self.__dict__:
             self.captioner.close()
+
+
+def _distinct(hits: list[Hit], gallery: GalleryIndex, threshold: float) -> list[Hit]:
+    """The hits whose stage-1 cosine with every better hit kept is below ``threshold`` (in order)."""
+    kept: list[Hit] = []
+    vectors: list[np.ndarray] = []
+    for hit in hits:
+        vector = np.asarray(gallery.vectors[gallery.row_of[hit.image_id]], np.float32)
+        if not vectors or float(np.max(np.stack(vectors) @ vector)) < threshold:
+            kept.append(hit)
+            vectors.append(vector)
+    return kept

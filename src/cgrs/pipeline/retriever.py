@@ -16,7 +16,11 @@ import sys
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
+from pydantic import ValidationError
+
 from ..data.dataset import Dataset, GalleryImage
+from ..data.filters import Where
+from ..data.images import path_text
 from ..errors import DataError, check_text
 from ..fusion import Ranked
 from .config import PipelineConfig
@@ -75,20 +79,21 @@ class Retriever:
             missing = [str(p) for p in paths if not p.is_file()]
             if missing:
                 raise DataError(f"image {missing[0]}: no such file")
-            dataset = Dataset("images", [GalleryImage(str(p), p) for p in paths], [])
+            dataset = Dataset("images", [GalleryImage(path_text(p), p) for p in paths], [])
         if not dataset.images:
             raise DataError(f"{data}: no images to index")
         self.dataset = dataset
         if callable(progress) or progress is False:
-            self.gallery = self.pipeline.build_index(dataset.images, progress or None)
+            self.gallery = self.pipeline.build_index(dataset.images, progress or None, dataset.root)
             return self
         from ..progress import progress_bars
 
         if progress is None and not sys.stderr.isatty():
-            self.gallery = self.pipeline.build_index(dataset.images)
+            self.gallery = self.pipeline.build_index(dataset.images, root=dataset.root)
             return self
         with progress_bars() as bars:
-            self.gallery = self.pipeline.build_index(dataset.images, bars("embed gallery", self.pipeline.pending_embeddings(dataset.images)))
+            self.gallery = self.pipeline.build_index(dataset.images, bars("embed gallery", self.pipeline.pending_embeddings(
+                dataset.images)), dataset.root)
         return self
 
     def _open(self) -> None:
@@ -123,28 +128,39 @@ class Retriever:
         """The ranking core's arrays for each query (rows, every score, ranks); see ``Ranked``."""
         return self.pipeline.rank(self._gallery(), self._texts(queries), self._k(k), alpha)
 
-    def search(self, query: str | Sequence[str], k: int | None = None,
-               alpha: float | None = None) -> SearchResult | list[SearchResult]:
+    def search(self, query: str | Sequence[str] | None = None, k: int | None = None, alpha: float | None = None, *,
+               where: Where | dict | None = None, image: str | Path | None = None,
+               dedupe: float | None = None) -> SearchResult | list[SearchResult]:
         """Search the indexed gallery.
 
         Args:
-            query: one text (returns its hits) or a list of texts (returns one list of hits per text).
+            query: one text (returns its hits) or a list of texts (returns one list of hits per text); None
+                with ``image``.
             k: hits per query (default ``top_k``); the first ``top_k`` are re-ranked with captions, the rest
                 follow in coarse order.
             alpha: weight of the coarse score (default: the calibrated or configured one).
+            where: filters applied before the top-k: a ``cgrs.data.filters.Where`` or its fields as a dict
+                (``{"near": (48.1, 11.5), "within_km": 2, "after": "2024-05-01", "folder": "site-a"}``).
+            image: an example image (a file or a gallery image id): see ``Pipeline.search``.
+            dedupe: hide near-duplicates at this stage-1 cosine (``result.hidden`` counts them).
 
         Returns:
             a ``SearchResult``: ``Hit`` objects best first (image id, file path, coarse/caption/final scores,
-            ranks, caption), with ``.fusion`` saying the alpha used and where it came from.
+            ranks, caption, metadata), with ``.fusion`` saying the alpha used and where it came from.
 
         Example:
             >>> hits = retriever.search("a river with a bridge", k=5)  # doctest: +SKIP
             >>> hits[0].path, hits.fusion.describe()  # doctest: +SKIP
         """
         gallery = self._gallery()
-        texts = self._texts(query)
-        results = self.pipeline.results(gallery, self.pipeline.rank(gallery, texts, self._k(k), alpha), texts)
-        return results[0] if isinstance(query, str) else results
+        texts = [] if query is None and image is not None else self._texts(query)
+        if isinstance(where, dict):
+            try:
+                where = Where(**where)
+            except ValidationError as exc:
+                raise DataError(f"where: {exc.errors()[0]['loc'][0]}: {exc.errors()[0]['msg']}") from None
+        results = self.pipeline.search(gallery, texts, self._k(k), alpha, where=where, image=image, dedupe=dedupe)
+        return results[0] if isinstance(query, str) or query is None else results
 
     def close(self) -> None:
         """Close the stores and the captioner's clients; the Retriever cannot be used afterwards."""
