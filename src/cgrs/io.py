@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import os
+import shutil
 import tempfile
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO, Callable
 
 import tomllib
 
@@ -45,25 +47,41 @@ def load_json(path: str | Path, what: str = "file") -> Any:
         raise DataError(f"{path}: invalid JSON ({exc.msg} at line {exc.lineno}, column {exc.colno})") from exc
 
 
-def atomic_write(path: str | Path, data: str | bytes) -> Path:
-    """Write ``data`` to ``path`` all or nothing: a temporary file in the same folder, fsync, rename, fsync
-    of the folder; the folder is created if missing. Returns ``path``."""
+def write_error(exc: OSError, path: str | Path) -> DataError:
+    """A failed write as one line naming the file (a full disk says so, as numpy's short writes do not)."""
+    full = exc.errno == errno.ENOSPC
+    if exc.errno is None:
+        with contextlib.suppress(OSError):
+            full = shutil.disk_usage(Path(path).parent).free < 1 << 20
+    return DataError(f"{'no space left on device' if full else exc.strerror or exc} writing {path}")
+
+
+def atomic_write(path: str | Path, data: str | bytes | Callable[[BinaryIO], object]) -> Path:
+    """Write ``path`` all or nothing: ``data`` (text, bytes, or a function writing to the open binary file)
+    goes to a temporary file in the same folder, fsync, rename, fsync of the folder; the folder is created
+    if missing. A failed write leaves the old file as it was and raises one ``DataError`` line."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    handle, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    tmp = None
     try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        handle, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
         with os.fdopen(handle, "wb") as f:
-            f.write(data.encode("utf-8") if isinstance(data, str) else data)
+            if callable(data):
+                data(f)
+            else:
+                f.write(data.encode("utf-8") if isinstance(data, str) else data)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    with contextlib.suppress(OSError):
+        tmp = None
         folder = os.open(path.parent, os.O_RDONLY)
         try:
             os.fsync(folder)
         finally:
             os.close(folder)
+    except OSError as exc:
+        raise write_error(exc, path) from None
+    finally:
+        if tmp is not None:
+            Path(tmp).unlink(missing_ok=True)
     return path

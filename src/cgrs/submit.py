@@ -9,15 +9,14 @@ The server takes a zip holding ``submission.txt`` at its root.
 
 from __future__ import annotations
 
-import os
 import re
-import tempfile
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Collection, Iterable, Mapping, Sequence
 
 from .errors import DataError
+from .io import atomic_write
 
 TOP_K = 10
 FILE_NAME = "submission.txt"
@@ -106,19 +105,6 @@ def submission_text(rankings: Mapping[str, Sequence[str]] | Iterable[tuple[str, 
     return "".join(lines)
 
 
-def _write_atomic(path: Path, write) -> None:
-    """``write(temp path)``, then rename onto ``path``: a crash or an error leaves no partial file."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    handle, name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(handle)
-    tmp = Path(name)
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-
-
 def write_submission(path: str | Path, rankings: Mapping[str, Sequence[str]] | Iterable[tuple[str, Sequence[str]]],
                      top_k: int = TOP_K, gallery_ids: Collection[str] | None = None,
                      expected_queries: Sequence[str] | None = None) -> Path:
@@ -133,7 +119,7 @@ def write_submission(path: str | Path, rankings: Mapping[str, Sequence[str]] | I
     file = Path(path)
     text = submission_text(rankings, top_k)
     validate_submission_text(text, file, expected_queries, gallery_ids, top_k)
-    _write_atomic(file, lambda tmp: tmp.write_text(text, encoding="utf-8"))
+    atomic_write(file, text)
     return file
 
 
@@ -243,11 +229,11 @@ def zip_submission(path: str | Path, zip_path: str | Path | None = None, expecte
     validate_submission(file, expected_queries, gallery_ids, top_k)
     target = Path(zip_path) if zip_path else file.with_suffix(".zip")
 
-    def write(tmp: Path) -> None:
-        with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED) as archive:
+    def write(handle) -> None:
+        with zipfile.ZipFile(handle, "w", compression=zipfile.ZIP_DEFLATED) as archive:
             archive.write(file, arcname=FILE_NAME)
 
-    _write_atomic(target, write)
+    atomic_write(target, write)
     return target
 
 

@@ -8,6 +8,7 @@ from pathlib import Path
 
 from ..assets import DEMO_GALLERY
 from ..data import read_captions_jsonl
+from ..io import atomic_write
 from ..pipeline import EvalReport, Pipeline, prepare, report_from
 from .common import out, print_report, progress_bars
 
@@ -60,8 +61,8 @@ def run_demo(pipe: Pipeline, output: Path, query: str) -> EvalReport:
                      f"{(hit.caption or '').replace('|', '/').replace(chr(10), ' / ')[:160]} |")
     lines += ["", f"Total time {elapsed:.1f} s; stage timings (s): " +
               ", ".join(f"{k} {v:.2f}" for k, v in prep.timings.items() if isinstance(v, float))]
-    (output / "REPORT.md").write_text("\n".join(lines) + "\n")
-    (output / "results.json").write_text(json.dumps(report.to_json(), indent=2) + "\n")
+    atomic_write(output / "REPORT.md", "\n".join(lines) + "\n")
+    atomic_write(output / "results.json", json.dumps(report.to_json(), indent=2) + "\n")
     out.print(f"report: {html}  (and {output / 'REPORT.md'}, {output / 'alpha_sweep.png'}; {elapsed:.1f} s)")
     pipe.close()
     return report

@@ -37,8 +37,6 @@ from __future__ import annotations
 
 import hashlib
 import io
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -47,6 +45,7 @@ import numpy as np
 from PIL import Image
 
 from ..errors import DataError
+from ..io import atomic_write
 from .dataset import Dataset, GalleryImage
 from .images import load_image
 
@@ -247,17 +246,6 @@ def corrupt_image(image: Image.Image, corruption: Corruption, key: str, seed: in
     return Image.fromarray(_to_uint8(y))
 
 
-def _write_atomic(path: Path, data: bytes) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".part-", suffix=path.suffix)
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            handle.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def corrupted_dir(out_dir: Path, corruption: Corruption, seed: int = 0) -> Path:
     """Where the images of one corruption and severity are written under ``out_dir``."""
     return Path(out_dir) / f"v{CORRUPTION_VERSION}-seed{seed}" / corruption.name / str(corruption.severity)
@@ -301,7 +289,7 @@ def corrupt_dataset(dataset: Dataset, corruption: Corruption, out_dir: str | Pat
                 buffer = io.BytesIO()
                 corrupt_image(clean, corruption, key, seed).save(buffer, format="PNG")
                 data = buffer.getvalue()
-            _write_atomic(path, data)
+            atomic_write(path, data)
         images.append(GalleryImage(image.image_id, path, image.platform))
         if progress:
             progress(1)

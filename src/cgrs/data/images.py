@@ -16,7 +16,6 @@ Images over PIL's decompression-bomb limit (about 179 megapixels) are refused na
 
 from __future__ import annotations
 
-import hashlib
 import os
 import re
 from pathlib import Path
@@ -25,6 +24,7 @@ import numpy as np
 from PIL import Image, UnidentifiedImageError
 
 from ..errors import ImageLoadError
+from ..fingerprint import file_digest
 
 MAX_PIXELS_ENV = "CGRS_MAX_IMAGE_PIXELS"
 
@@ -37,11 +37,7 @@ def path_text(path: str | Path) -> str:
 def content_hash(path: Path) -> str:
     """SHA-256 of the file bytes: the same image under another name is the same key."""
     try:
-        digest = hashlib.sha256()
-        with open(path, "rb") as handle:
-            for block in iter(lambda: handle.read(1 << 20), b""):
-                digest.update(block)
-        return digest.hexdigest()
+        return file_digest(path)
     except FileNotFoundError as exc:
         raise ImageLoadError(f"image file not found: {path_text(path)}") from exc
     except OSError as exc:

@@ -30,6 +30,7 @@ from typing import Callable, Iterable, Iterator, Sequence
 import numpy as np
 
 from ..errors import DataError
+from ..io import atomic_write
 
 DEFAULT_SHARD_ROWS = 4096
 DEFAULT_FLUSH_S = 10.0
@@ -53,19 +54,6 @@ def gallery_fingerprint(keys: Sequence[str]) -> str:
         digest.update(b"\n")
     digest.update(str(len(keys)).encode())
     return digest.hexdigest()[:24]
-
-
-def _write_atomic(path: Path, write: Callable[[object], None]) -> None:
-    tmp = path.with_name(path.name + f".tmp-{secrets.token_hex(4)}")
-    try:
-        with open(tmp, "wb") as handle:
-            write(handle)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
 
 
 class EmbeddingStore:
@@ -230,7 +218,7 @@ class EmbeddingStore:
                 self._gather(chunk, part)
                 handle.write(part.tobytes())
 
-        _write_atomic(path, write)
+        atomic_write(path, write)
         self._prune_galleries(folder)
         return np.load(path, mmap_mode="r")
 
@@ -256,8 +244,8 @@ class EmbeddingStore:
         number = self._next
         self._next += 1
         base = self.dir / f"shard-{number:06d}-{secrets.token_hex(4)}"
-        _write_atomic(base.with_suffix(".npy"), lambda handle: np.save(handle, vectors))
-        _write_atomic(base.with_suffix(".keys"), lambda handle: handle.write(("\n".join(keys) + "\n").encode()))
+        atomic_write(base.with_suffix(".npy"), lambda handle: np.save(handle, vectors))
+        atomic_write(base.with_suffix(".keys"), lambda handle: handle.write(("\n".join(keys) + "\n").encode()))
         slot = max(self._files, default=-1) + 1
         self._files[slot] = base.with_suffix(".npy")
         self._rows[slot] = len(keys)
@@ -272,8 +260,11 @@ class EmbeddingStore:
         writer = ShardWriter(self, shard_rows or self.shard_rows, self.flush_s if flush_s is None else flush_s)
         try:
             yield writer
-        finally:
-            writer.flush()
+        except BaseException:
+            with contextlib.suppress(Exception):  # keep what was computed; the block's error is the one to report
+                writer.flush()
+            raise
+        writer.flush()
 
     def fill(self, keys: Sequence[str], compute: Callable[[list[int]], np.ndarray], batch: int = 256,
              progress: Callable[[int], None] | None = None) -> int:

@@ -19,7 +19,6 @@ The ruamel config comes back as plain dicts, lists and numbers (``Checkpoint.con
 
 from __future__ import annotations
 
-import os
 import pickle
 import types
 from dataclasses import dataclass, field
@@ -29,6 +28,7 @@ from typing import Any, Mapping
 import torch
 
 from ...errors import ModelLoadError
+from ...io import atomic_write
 from .config import GeoTextConfig
 
 FORMAT = "cgrs-geotext/1"
@@ -264,9 +264,5 @@ def load_into(model: torch.nn.Module, state: Mapping[str, torch.Tensor], source:
 def save_checkpoint(path: str | Path, model: torch.nn.Module, config: GeoTextConfig, **extra: Any) -> Path:
     """Write ``{'model', 'geotext_config', 'format', **extra}`` atomically (temp file, then rename).
     Everything but tensors is plain Python, so it reads back with ``weights_only=True``."""
-    file = Path(path)
-    file.parent.mkdir(parents=True, exist_ok=True)
-    tmp = file.with_name(file.name + ".tmp")
-    torch.save({"model": model.state_dict(), "geotext_config": config.to_dict(), "format": FORMAT, **extra}, tmp)
-    os.replace(tmp, file)
-    return file
+    state = {"model": model.state_dict(), "geotext_config": config.to_dict(), "format": FORMAT, **extra}
+    return atomic_write(path, lambda handle: torch.save(state, handle))
