@@ -53,7 +53,8 @@ def write_error(exc: OSError, path: str | Path) -> DataError:
     if exc.errno is None:
         with contextlib.suppress(OSError):
             full = shutil.disk_usage(Path(path).parent).free < 1 << 20
-    return DataError(f"{'no space left on device' if full else exc.strerror or exc} writing {path}")
+    reason = "no space left on device" if full else exc.strerror or str(exc)
+    return DataError(f"{reason} writing {path}" if str(path) else reason)
 
 
 def atomic_write(path: str | Path, data: str | bytes | Callable[[BinaryIO], object]) -> Path:
