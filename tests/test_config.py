@@ -76,7 +76,7 @@ def test_malformed_config_values_are_one_line_errors(tmp_path, text):
 
 
 def test_a_cache_dir_flag_that_cannot_expand_is_one_line(tmp_path):
-    from tests.conftest import run_cli
+    from conftest import run_cli
 
     result = run_cli(["search", "boats", "--cache-dir", "~nouser-cgrs-x/y", "--data", str(tmp_path / "none")])
     assert result.code == 2 and "cache_dir" in result.stderr and "Traceback" not in result.stderr

@@ -13,20 +13,14 @@ import pytest
 import torch
 from PIL import Image
 
+from cgrs.data.readers import building_labels
 from cgrs.encoders import ENCODERS, RESCORERS
 from cgrs.encoders.geotext import checkpoint as ckpt
 from cgrs.encoders.geotext.config import CLIP_MEAN, CLIP_STD, GeoTextConfig
-from cgrs.encoders.geotext.evaluate import (
-    itc_topk,
-    itm_score_matrix_i2t,
-    itm_score_matrix_t2i,
-    official_building_groups,
-    official_recalls,
-    true_building_groups,
-)
 from cgrs.encoders.geotext.model import GeoTextModel, roi_align
 from cgrs.encoders.geotext.preprocess import ImageTransform, pre_caption
 from cgrs.errors import DataError, ModelLoadError
+from cgrs.metrics import recall_from_scores
 from test_geotext_helpers import MANIFEST, minilm_dir, one_thread, save_tiny_checkpoint, tiny_model  # noqa: F401
 
 
@@ -153,57 +147,40 @@ def test_roi_align_matches_torchvision_semantics():
         assert np.allclose(got[n].numpy(), _roi_reference(feat.numpy(), box, 5), atol=1e-10), box
 
 
-# -- ITC top-k and ITM rescoring --------------------------------------------------------------------------
-def test_itc_topk_matches_a_full_sort():
-    torch.manual_seed(1)
-    texts = torch.nn.functional.normalize(torch.randn(4, 16), dim=-1)
-    images = torch.nn.functional.normalize(torch.randn(30, 16), dim=-1)
-    scores, idx = itc_topk(texts, images, 5)
-    full = (texts @ images.t()).numpy()
-    assert np.array_equal(idx.numpy(), np.argsort(-full, axis=1)[:, :5])
-    assert np.allclose(scores.numpy(), np.sort(full, axis=1)[:, ::-1][:, :5])
+# -- the official evaluation (Method/re_bbox.py itm_eval), an oracle for cgrs's metric ----------------------
+def _numbered(labels) -> list[int]:
+    seen: dict[str, int] = {}
+    return [seen.setdefault(label, len(seen)) for label in labels]
 
 
-def test_itm_score_matrices_fill_only_the_top_k():
-    model = tiny_model()
-    cfg = model.config
-    torch.manual_seed(2)
-    with torch.no_grad():
-        tokens = model.embed_image(torch.randn(6, 3, cfg.image_res, cfg.image_res))
-        ids = torch.randint(1000, 3000, (3, 8))
-        mask = torch.ones_like(ids)
-        mask[1, 5:] = 0
-        text = model.embed_text(ids, mask)
-        sims = model.text_feat(text) @ model.image_feat(tokens).t()
-        t2i = itm_score_matrix_t2i(model, sims, text, mask, tokens, k=4, batch_size=3)
-        i2t = itm_score_matrix_i2t(model, sims.t().contiguous(), text, mask, tokens, k=2, batch_size=1)
-        for t in range(3):
-            top = set(sims[t].topk(4).indices.tolist())
-            for i in range(6):
-                if i in top:
-                    expected = model.itm_logits(text[t:t + 1], mask[t:t + 1], tokens[i:i + 1])[0, 1]
-                    assert torch.isclose(t2i[t, i], expected, atol=1e-5)
-                else:
-                    assert t2i[t, i] == -100.0
-        assert ((i2t != -100.0).sum(dim=1) == 2).all()
+def official_recalls(scores_t2i: np.ndarray, txt2img, img2building) -> dict[str, float]:
+    """``img_r1/5/10`` as ``itm_eval`` prints them: a hit is any image of the text's building label;
+    ``np.argsort(row)[::-1]`` order (ties: the higher index first)."""
+    img_building = np.asarray(img2building)
+    ranks = [np.where(img_building[np.argsort(row, kind="stable")[::-1]] == img_building[txt2img[q]])[0][0]
+             for q, row in enumerate(scores_t2i)]
+    return {f"img_r{k}": 100.0 * float(np.mean(np.asarray(ranks) < k)) for k in (1, 5, 10)}
 
 
-def test_official_building_groups_reproduce_the_counter_quirk():
+def test_building_labels_reproduce_the_official_counter_quirk():
     ids = ["0001/a.jpeg", "0001/b.jpeg", "0001/c.jpeg", "0002/a.jpeg", "0002/b.jpeg", "0003/a.jpeg", "0001/z.jpeg",
            "0004/a.jpeg", "0004/b.jpeg"]
     # checked against Method/dataset/re_bbox_dataset.py re_eval_dataset run on these ids
-    assert official_building_groups(ids) == [0, 0, 0, 0, 1, 1, 2, 3, 4]
-    assert true_building_groups(ids) == [0, 0, 0, 1, 1, 2, 0, 3, 3]
+    assert _numbered(building_labels(ids, off_by_one=True)) == [0, 0, 0, 0, 1, 1, 2, 3, 4]
+    assert _numbered(building_labels(ids)) == [0, 0, 0, 1, 1, 2, 0, 3, 3]
 
 
-def test_official_recalls_on_a_hand_made_score_matrix():
-    img2building = [0, 0, 1]
-    txt2img = [0, 1, 2]
-    t2i = np.array([[0.9, 0.1, 0.5], [0.1, 0.2, 0.9], [0.3, 0.2, 0.1]])   # text 1 misses at R@1, text 2 at R@1/R@2
-    i2t = t2i.T.copy()
-    result = official_recalls(i2t, t2i, txt2img, img2building)
-    assert result["img_r1"] == pytest.approx(100 / 3)
-    assert result["img_r5"] == 100.0
+@pytest.mark.parametrize("off_by_one", [False, True])
+def test_cgrs_recall_equals_the_official_evaluation(off_by_one):
+    rng = np.random.default_rng(3)
+    ids = [f"{b:04d}/image-{i}.jpeg" for b in range(12) for i in range(rng.integers(1, 5))]
+    labels = _numbered(building_labels(ids, off_by_one=off_by_one))
+    txt2img = rng.integers(0, len(ids), 40).tolist()
+    scores = np.round(rng.random((40, len(ids))), 1)       # coarse values: many ties
+    relevant = [[i for i, lab in enumerate(labels) if lab == labels[t]] for t in txt2img]
+    ours = recall_from_scores(scores, relevant, (1, 5, 10))
+    theirs = official_recalls(scores, txt2img, labels)
+    assert [ours.recalls[k] for k in (1, 5, 10)] == pytest.approx([theirs[f"img_r{k}"] for k in (1, 5, 10)])
 
 
 # -- the registered encoder and rescorer ------------------------------------------------------------------

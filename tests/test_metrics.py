@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from cgrs.metrics import candidate_order, first_hit_ranks, rank_order, recall_at_k, recall_from_scores
+from cgrs.metrics import first_hit_ranks, rank_order, recall_at_k, recall_from_scores
 
 
 def test_hand_computed_example():
@@ -115,11 +115,3 @@ def test_the_tie_order_is_stated_and_does_not_depend_on_depth_or_candidate_order
     for k in (1, 10, 37, 399):   # a cut list is the prefix of the full order, ties at the cut included
         assert np.array_equal(rank_order(scores, k=k), full[:, :k])
     assert np.array_equal(rank_order(scores.T, axis=0, k=10), full[:, :10].T)
-    # candidates in any order, re-sorted with the gallery row as tie-break, give the full order's prefix
-    depth = 60
-    rows = np.array([rng.permutation(full[q, :depth]) for q in range(len(scores))])
-    cand = np.take_along_axis(scores, rows, axis=1)
-    ranked = np.take_along_axis(rows, candidate_order(cand, rows), axis=1)
-    assert np.array_equal(ranked, full[:, :depth])
-    with pytest.raises(ValueError, match="shape"):
-        candidate_order(cand, rows[:, :5])

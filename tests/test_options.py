@@ -9,7 +9,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
-from tests.conftest import assert_one_line_error, run_cli
+from conftest import assert_one_line_error, run_cli
 
 from cgrs.captioners import CAPTIONERS
 from cgrs.encoders import ENCODERS, RESCORERS

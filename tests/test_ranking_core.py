@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from tests.conftest import REPO, run_cli
+from conftest import REPO, run_cli
 
 from cgrs import Candidates, Hit, Retriever
 from cgrs.errors import DataError

@@ -11,8 +11,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 from PIL import Image
-from tests.conftest import DEMO, run_cli
-from tests.test_metadata import _dms
+from conftest import DEMO, run_cli
+from test_metadata import _dms
 
 from cgrs import Retriever
 

@@ -245,3 +245,28 @@ def make_submission(rankings: Mapping[str, Sequence[str]] | Iterable[tuple[str, 
     out = Path(output_dir)
     txt = write_submission(out / FILE_NAME, rankings, top_k, gallery_ids, expected_queries)
     return txt, zip_submission(txt, out / "submission.zip", expected_queries, gallery_ids, top_k)
+
+
+def rank_queries(pipe, data: Path, queries: Path, stage: str = "final", depth: int = TOP_K,
+                 bars=None) -> tuple[list[str], list[list[str]], list[str]]:
+    """(query ids, ranked gallery image names per query, gallery names) for a Track 4 folder."""
+    if stage not in ("final", "coarse"):
+        raise DataError(f"--stage must be final or coarse, got {stage!r}")
+    from .data import read_image_folder
+
+    dataset = read_image_folder(data, queries)
+    names = [Path(image.image_id).name for image in dataset.images]
+    if len(set(names)) != len(names):
+        raise DataError(f"{data}: two images share a file name in different folders; the submission needs unique names")
+    if len(dataset.images) < depth:
+        raise DataError(f"{data}: {len(dataset.images)} images, fewer than the {depth} a submission line lists")
+    progress = bars("embed gallery", pipe.pending_embeddings(dataset.images)) if bars else None
+    gallery = pipe.build_index(dataset.images, progress)
+    texts = [q.text for q in dataset.queries]
+    k = max(pipe.config.top_k, depth)
+    if stage == "final":
+        rows = pipe.rank(gallery, texts, k).rows
+    else:
+        rows = pipe.candidates(gallery, texts, k, captions=False).rows
+    ranked = [[names[r] for r in row.tolist()] for row in rows]
+    return [q.query_id for q in dataset.queries], ranked, names

@@ -8,8 +8,7 @@ of the official GeoText-1652 and X-VLM ``itm_eval`` (``np.argsort(score)[::-1]``
 sort: ascending with ties by index, then reversed. (numpy's default ``argsort`` is not stable, and on
 machines where it dispatches to a SIMD sort its tie order varies, so the literal official line is
 not reproducible on ties; cgrs pins the stable reading.) ``rank_order`` ranks a score matrix this
-way and ``candidate_order`` re-sorts candidate lists, breaking ties by the higher gallery row, so a
-list cut at any depth ranks its items the same as the full list.
+way; a list cut at any depth ranks its items the same as the full list.
 """
 
 from __future__ import annotations
@@ -68,27 +67,6 @@ def rank_order(scores: np.ndarray | Sequence[float], axis: int = -1, k: int | No
             pool = np.flatnonzero(flat[r] <= cut[r])
             out[r] = pool[np.lexsort((-pool, flat[r, pool]))][:kk]
     return np.moveaxis(out.reshape(*key.shape[:-1], kk), -1, axis)
-
-
-def candidate_order(scores: np.ndarray, rows: np.ndarray) -> np.ndarray:
-    """Positions that sort each candidate list best first; equal scores: the higher gallery row first.
-
-    Args:
-        scores: (queries x candidates) scores, higher is better (NaN ranks last).
-        rows: the gallery row of each candidate, same shape; the tie-break, so a list re-sorted this
-            way agrees with ``rank_order`` over the full gallery whatever order the candidates came in.
-
-    Returns:
-        int64 positions along the last axis: ``np.take_along_axis(rows, order, axis=-1)`` is the ranking.
-
-    Example:
-        >>> candidate_order(np.array([[0.5, 0.9, 0.5]]), np.array([[3, 7, 8]])).tolist()
-        [[1, 2, 0]]
-    """
-    scores, rows = np.asarray(scores), np.asarray(rows)
-    if scores.shape != rows.shape:
-        raise ValueError(f"scores {scores.shape} and rows {rows.shape} differ in shape")
-    return np.lexsort((-rows.astype(np.int64), _descending_key(scores)), axis=-1).astype(np.int64)
 
 
 def first_hit_ranks(ranked: np.ndarray | Sequence[Sequence[int]], relevant: Sequence[Sequence[int]]) -> np.ndarray:

@@ -8,9 +8,9 @@ from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
+from ..fusion import MISSING_CAPTION_SCORE, extend
+from ..fusion.calibration import image_class
 from ..metrics import first_hit_ranks, recall_at_k
-from ..pipeline.calibrate import image_class
-from ..pipeline.ranking import MISSING_CAPTION_SCORE, extend
 from .html import write_report
 from .model import QueryExample, RankedImage, ReportData
 

@@ -15,8 +15,7 @@ from .encoder import GeoTextEncoder, GeoTextRescorer, GeoTextRuntime, geotext_en
 _LAZY = {
     "Checkpoint": "checkpoint", "load_checkpoint": "checkpoint", "load_into": "checkpoint",
     "save_checkpoint": "checkpoint", "GeoTextModel": "model", "ImageTransform": "preprocess",
-    "RandomAugment": "preprocess", "pre_caption": "preprocess", "official_building_groups": "evaluate",
-    "official_recalls": "evaluate", "true_building_groups": "evaluate",
+    "RandomAugment": "preprocess", "pre_caption": "preprocess",
 }
 
 
