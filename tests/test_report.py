@@ -10,9 +10,13 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from cgrs.pipeline.evaluate import SweepResult
-from cgrs.report import QueryExample, RankedImage, ReportData, write_report
-from cgrs.report.build import per_class_recall, pick_queries
+import cgrs
+from cgrs.metrics import RecallResult
+from cgrs.pipeline.evaluate import EvalReport, SweepResult
+from cgrs.pipeline.ranking import Hit
+from cgrs.report import QueryExample, RankedImage, ReportData, plots, write_report
+from cgrs.report.build import per_class_recall, pick_queries, unique_sentences
+from cgrs.report.html import _finalize
 
 
 class _Tags(HTMLParser):
@@ -29,22 +33,27 @@ def _image(path: Path, color: tuple[int, int, int], size=(256, 200)) -> Path:
     return path
 
 
-def _case(tmp_path: Path) -> ReportData:
+def _recall(**values: float) -> RecallResult:
+    return RecallResult({int(k[1:]): v for k, v in values.items()}, 10)
+
+
+def _case(tmp_path: Path, alpha: float = 0.5) -> ReportData:
     src = tmp_path / "src"
-    src.mkdir()
+    src.mkdir(exist_ok=True)
     paths = {name: _image(src / f"{name}.png", color)
              for name, color in [("harbor1", (10, 60, 200)), ("harbor2", (20, 80, 180)), ("beach3", (230, 210, 150)),
-                                 ("forest4", (20, 120, 30)), ("river5", (40, 90, 160)), ("odd <id> & 6", (90, 90, 90))]}
+                                 ("forest4", (20, 120, 30)), ("river5", (40, 90, 160)), ('odd <id> & "6"', (90, 90, 90))]}
     ids = list(paths)
 
     def item(i: int, coarse_rank: int, final_rank: int, relevant=False, caption=None, missing=False) -> RankedImage:
-        return RankedImage(ids[i], None if missing else paths[ids[i]], 0.5 - 0.01 * coarse_rank, None if caption is None else 0.4,
-                           0.45 - 0.01 * final_rank, caption, coarse_rank, final_rank, relevant)
+        hit = Hit(image_id=ids[i], coarse_score=0.5 - 0.01 * coarse_rank, caption_score=None if caption is None else 0.4,
+                  final_score=0.45 - 0.01 * final_rank, coarse_rank=coarse_rank, final_rank=final_rank, caption=caption)
+        return RankedImage(hit, relevant, None if missing else paths[ids[i]])
 
     examples = [
         QueryExample("harbor1#0", "boats <script>alert(1)</script> in a harbor", ["harbor1"],
                      [item(2, 1, 3), item(0, 2, 1, True), item(1, 3, 2), item(3, 4, 4), item(4, 5, 5)],
-                     [item(0, 2, 1, True, "many boats\nsome piers"), item(1, 3, 2, caption="boats"),
+                     [item(0, 2, 1, True, "many boats\nsome piers"), item(1, 3, 2, caption="<b>boats</b>"),
                       item(2, 1, 3, caption="a beach"), item(3, 4, 4, caption="trees"), item(5, 6, 5, caption=None, missing=True)],
                      "reranking moved the first relevant image up: rank 2 -> rank 1"),
         QueryExample("beach3#1", "a sandy beach", ["beach3"],
@@ -52,16 +61,21 @@ def _case(tmp_path: Path) -> ReportData:
     ]
     sweep = SweepResult([0.0, 0.5, 1.0], {"strict": {"R@1": [10.0, 20.0, 15.0], "R@5": [40.0, 50.0, 45.0]}},
                         {"strict": {"R@1": 15.0, "R@5": 45.0}})
+    evaluation = EvalReport(
+        "tiny:val", {}, (1, 5),
+        {"text_to_image": {"strict": {"coarse": _recall(R1=15.0, R5=45.0), "reranked": _recall(R1=20.0, R5=50.0)}},
+         "image_to_text": {"strict": {"coarse": _recall(R1=33.0, R5=66.0), "reranked": _recall(R1=31.0, R5=77.0)}}},
+        {"strict": {"R@1": 40.0, "R@5": 90.0}}, {"embed_gallery": 1.25, "caption": 0.5, "captions_new": 6},
+        2, 6, {"alpha": alpha, "normalization": "none", "source": f"calibrated: {tmp_path}/calibration.json"})
     return ReportData(
-        title="tiny report", dataset="tiny:val", images=6, queries=2,
-        models={"encoder": "lite:x", "captioner": "retrieval:y", "sentence encoder": "minilm:z"},
-        alpha=0.5, normalization="none", fusion_source="calibrated: /somewhere/calibration.json", top_k=20, ks=(1, 5),
-        recall={"strict": {"coarse": {"R@1": 15.0, "R@5": 45.0}, "reranked": {"R@1": 20.0, "R@5": 50.0}}},
-        ceiling={"strict": {"R@1": 40.0, "R@5": 90.0}}, curve_ks=[1, 2, 3, 4, 5],
+        title="tiny report", evaluation=evaluation,
+        models={"encoder": f"hf:{tmp_path}/models/clip@abc", "captioner": "retrieval:y", "sentence encoder": "minilm:z"},
+        top_k=20, curve_ks=[1, 2, 3, 4, 5],
         curves={"strict": {"coarse": [15, 25, 35, 40, 45], "reranked": [20, 30, 40, 45, 50]}},
         per_class={"harbor": {"coarse": {"R@1": 0.0, "R@5": 100.0}, "reranked": {"R@1": 100.0, "R@5": 100.0}},
                    "beach": {"coarse": {"R@1": 100.0, "R@5": 100.0}, "reranked": {"R@1": 100.0, "R@5": 100.0}}},
-        per_class_protocol="strict", sweep=sweep, examples=examples, relevance_protocol="strict")
+        per_class_protocol="strict", sweep=sweep, examples=examples, relevance_protocol="strict",
+        sampling="2 queries drawn by hand.", notes=[f"gallery read from {tmp_path}/src"])
 
 
 def test_write_report_files_and_marks(tmp_path):
@@ -90,12 +104,64 @@ def test_write_report_files_and_marks(tmp_path):
     rel = [attrs for tag, attrs in parser.tags if tag == "div" and "rel" in (attrs.get("class") or "").split()]
     assert [a["data-image-id"] for a in rel] == ["harbor1", "harbor1", "beach3", "beach3"]
     assert "#1 (was #2)" in text and "many boats" in text and "some piers" in text
-    # user text is escaped
+    assert text.count('class="query"') == 2 and "coarse top-5" in text and "reranked top-5" in text
+    assert "alpha 0.5" in text and "2 queries drawn by hand." in text
+
+
+def test_report_escapes_user_and_model_text(tmp_path):
+    text = write_report(_case(tmp_path), tmp_path / "report").read_text(encoding="utf-8")
+    parser = _Tags()
+    parser.feed(text)
     assert "<script>alert(1)</script>" not in text and "&lt;script&gt;" in text
-    assert "odd &lt;id&gt; &amp; 6" in text
-    # where alpha came from is stated
-    assert "calibrated: /somewhere/calibration.json" in text and "alpha 0.5" in text
-    assert text.count('class="query"') == 2
+    assert "<b>boats</b>" not in text and "&lt;b&gt;boats&lt;/b&gt;" in text       # a caption is text, never markup
+    assert "odd &lt;id&gt; &amp; &#34;6&#34;" in text
+    ids = {attrs["data-image-id"] for tag, attrs in parser.tags if tag == "div" and "data-image-id" in attrs}
+    assert 'odd <id> & "6"' in ids                                                 # quotes escaped inside attributes
+
+
+def test_report_names_no_absolute_path(tmp_path):
+    text = write_report(_case(tmp_path), tmp_path / "report").read_text(encoding="utf-8")
+    assert str(tmp_path) not in text and str(Path(cgrs.__file__).parent) not in text
+    assert "calibrated: calibration.json" in text and "clip@abc" in text      # the file's name stays
+    assert "http://example.org/a" in _finalize("see http://example.org/a")    # a URL is no path
+    assert _finalize(str(Path(cgrs.__file__).parent / "assets" / "calibration.json")) == "cgrs/assets/calibration.json"
+
+
+def test_report_tables_timings_and_image_to_text(tmp_path):
+    text = write_report(_case(tmp_path), tmp_path / "report").read_text(encoding="utf-8")
+    assert "image to text" in text and "77.00" in text and "text to image" in text
+    assert "maximum achievable" in text
+    assert "<h2>Timings</h2>" in text and "embed gallery" in text and "1.25" in text and ">6<" in text
+
+
+def test_report_with_alpha_1_shows_one_row_and_says_why(tmp_path):
+    text = write_report(_case(tmp_path, alpha=1.0), tmp_path / "report").read_text(encoding="utf-8")
+    assert "alpha 1: captions do not change the order" in text
+    assert text.count('class="row"') == 2                             # one row per query
+    assert "reranked top-5" not in text and "(was #" not in text
+    assert text.count("<td class=\"l\">coarse = reranked (alpha 1)</td>") == 2   # one row per direction, not two
+    assert "<td class=\"l\">reranked</td>" not in text and "caption" in text
+
+
+def test_plots_integer_k_ticks_and_legend_off_the_bars(tmp_path, monkeypatch):
+    figures = []
+    monkeypatch.setattr(plots, "_save", lambda fig, path: figures.append(fig) or Path(path))
+    plots.recall_curves([1, 2, 3, 4, 5, 6, 7], {"strict": {"coarse": [10, 20, 30, 40, 50, 60, 70]}}, tmp_path / "c.png")
+    ticks = figures[0].axes[0].get_xticks()
+    assert len(ticks) > 1 and all(float(t).is_integer() for t in ticks)
+    per_class = {c: {"coarse": {"R@5": 100.0}, "reranked": {"R@5": 100.0}} for c in ("a", "b", "c")}
+    plots.per_class_bars(per_class, "R@5", tmp_path / "b.png", "full bars")
+    fig = figures[1]
+    fig.canvas.draw()
+    ax = fig.axes[0]
+    legend = ax.get_legend().get_window_extent()
+    assert legend.y0 >= ax.get_window_extent().y1 - 1             # above the axes: no bar (100%) under it
+    assert all(not legend.overlaps(bar.get_window_extent()) for bar in ax.patches)
+
+
+def test_no_matplotlib_in_the_pipeline_package():
+    pipeline = Path(cgrs.__file__).parent / "pipeline"
+    assert [p.name for p in pipeline.rglob("*.py") if "matplotlib" in p.read_text()] == []
 
 
 def test_write_report_without_optional_parts(tmp_path):
@@ -140,3 +206,12 @@ def test_pick_queries_prefers_unseen_groups():
     groups = ["a", "a", "a", "a", "b", "b", "c", "c"]
     qs = [q for q, _ in pick_queries(coarse, final, 3, seed=0, groups=groups)]
     assert sorted({groups[q] for q in qs}) == ["a", "b", "c"]
+
+
+def test_unique_sentences_marks_captions_of_one_image():
+    from cgrs.data import Dataset, GalleryImage, Query
+
+    images = [GalleryImage(i, Path(f"{i}.jpg")) for i in ("a", "b", "c")]
+    queries = [Query("a#0", "A plane.", "a"), Query("b#0", "a  plane", "b"), Query("c#0", "a plane", "c"),
+               Query("a#1", "two planes near a hangar", "a"), Query("c#1", "a river", "c"), Query("c#2", "A river!", "c")]
+    assert unique_sentences(Dataset("d", images, queries)).tolist() == [False, False, False, True, True, True]

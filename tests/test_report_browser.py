@@ -9,6 +9,7 @@ A screenshot goes to the test's tmp folder, and to docs/report.png with CGRS_UPD
 from __future__ import annotations
 
 import os
+import re
 from html.parser import HTMLParser
 from pathlib import Path
 
@@ -53,8 +54,9 @@ class _Images(HTMLParser):
             self.src.append(dict(attrs)["src"])
 
 
-def test_evaluate_report_content(report_dir, demo_dir):
+def test_evaluate_report_content(report_dir, demo_dir, cache_dir):
     from cgrs.data import read_captions_jsonl
+    from cgrs.report.build import unique_sentences
 
     text = (report_dir / "index.html").read_text(encoding="utf-8")
     parser = _Images()
@@ -62,13 +64,25 @@ def test_evaluate_report_content(report_dir, demo_dir):
     assert all((report_dir / src).is_file() for src in parser.src)
     for name in ("recall_curves.png", "per_class.png", "alpha_sweep.png"):
         assert name in parser.src
-    ids = {image.image_id for image in read_captions_jsonl(demo_dir, split="val").images}
+    dataset = read_captions_jsonl(demo_dir, split="val")
+    ids = {image.image_id for image in dataset.images}
     assert text.count('class="query"') == 12
     shown = [src for src in parser.src if src.startswith("thumbs/")]
     assert shown and all(any(src.startswith(f"thumbs/{i}-") for i in ids) for src in shown)
     assert "Alpha from:" in text and ("calibrated:" in text or "paper default" in text)
-    assert "reranked top-5" in text and "coarse top-5" in text and "relevant" in text
-    assert "Recall per class (strict protocol)" in text
+    if "alpha 1: captions do not change the order" in text:      # the calibrated default: one row per query
+        assert text.count('class="row"') == 12 and "top-5 (coarse = reranked)" in text and "reranked top-5" not in text
+    else:
+        assert "reranked top-5" in text and "coarse top-5" in text
+    assert "relevant" in text and "Recall per class (strict protocol)" in text
+    assert "<h2>Timings</h2>" in text and "embed gallery" in text
+    for folder in (REPO, demo_dir, cache_dir, report_dir, Path.home()):   # no install, data or home folder named
+        assert str(folder) not in text, folder
+    # the sampled queries' sentences are the caption of one image only (no duplicate-caption ambiguity)
+    unique = dict(zip((q.query_id for q in dataset.queries), unique_sentences(dataset)))
+    sampled = re.findall(r'data-query-id="([^"]+)"', text)
+    assert len(sampled) == 12 and all(unique[q] for q in sampled)
+    assert "whose sentence is the caption of one image only" in text
 
 
 @pytest.mark.browser

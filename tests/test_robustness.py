@@ -15,6 +15,7 @@ from cgrs.data import read_captions_jsonl
 from cgrs.data.corrupt import Corruption, corrupt_dataset
 from cgrs.pipeline import Pipeline, PipelineConfig, evaluate, evaluate_corruptions
 from cgrs.pipeline.robustness import RobustnessReport, relative_drop
+from cgrs.report.plots import robustness as plot_robustness
 
 
 @pytest.fixture(scope="module")
@@ -44,6 +45,19 @@ def test_relative_drop_by_hand():
     assert "| fog | 5 | 10.00 | 75.0 |" in report.markdown()
 
 
+def test_robustness_markdown_is_plain_text():
+    """Plain markdown, whatever prints it: no rich markup, no escape codes, every table row one line
+    with its table's number of cells."""
+    clean = {"strict": {"coarse": {1: 40.0, 5: 70.0}, "reranked": {1: 45.0, 5: 72.0}}}
+    report = RobustnessReport("d", (1, 5), clean, {Corruption("fog", s): clean for s in (1, 2)})
+    text = report.markdown()
+    assert "\x1b" not in text and "[bold" not in text and "[/" not in text
+    tables = [block.splitlines() for block in text.split("\n\n") if block.startswith("|")]
+    assert len(tables) == 2
+    for rows in tables:
+        assert len({row.count("|") for row in rows}) == 1, rows
+
+
 def test_evaluate_corruptions_keeps_clean_and_corrupted_apart(tiny, tmp_path):
     pipe = Pipeline(PipelineConfig(cache_dir=tmp_path / "cache"))
     specs = [Corruption("occlusion", 5), Corruption("gaussian_noise", 5)]
@@ -66,7 +80,7 @@ def test_evaluate_corruptions_keeps_clean_and_corrupted_apart(tiny, tmp_path):
         [data["relative_drop_percent"]["strict"]["reranked"][s.label] for s in specs]), abs=1e-3)
     table = report.markdown()
     assert "| clean | - |" in table and "| occlusion | 5 |" in table and "| **all** |" in table
-    report.plot(tmp_path / "robustness.png", "strict")
+    plot_robustness(report, tmp_path / "robustness.png", "strict")
     assert (tmp_path / "robustness.png").stat().st_size > 10_000
     pipe.close()
 

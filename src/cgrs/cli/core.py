@@ -300,10 +300,11 @@ def evaluate(config: ConfigOpt = None, data: DataOpt = None, split: SplitOpt = N
     if report_json:
         report_json.write_text(json.dumps(report.to_json(), indent=2) + "\n")
     if report_dir:
+        from ..pipeline import prepare
         from ..report import write_evaluation_report
 
         with progress_bars() as bars:
-            out.print(f"report: {write_evaluation_report(pipe, dataset, report_dir, _ks(ks), bars)}")
+            out.print(f"report: {write_evaluation_report(pipe, prepare(pipe, dataset, _ks(ks), bars, directions), report_dir)}")
     pipe.close()
 
 
@@ -327,7 +328,9 @@ def sweep_alpha(config: ConfigOpt = None, data: DataOpt = None, split: SplitOpt 
     with progress_bars() as bars:
         result = run_sweep(pipe, dataset, alphas, _ks(ks), bars)
     output.mkdir(parents=True, exist_ok=True)
-    result.plot(output / "alpha_sweep.png", dataset.name)
+    from ..report.plots import alpha_sweep as plot_sweep
+
+    plot_sweep(result, output / "alpha_sweep.png", dataset.name)
     (output / "alpha_sweep.md").write_text(f"# Alpha sweep on {dataset.name}\n\n{result.markdown()}\n")
     out.print(result.markdown())
     out.print(f"wrote {output / 'alpha_sweep.png'} and {output / 'alpha_sweep.md'}")

@@ -33,10 +33,8 @@ def run_demo(pipe: Pipeline, output: Path, query: str) -> EvalReport:
     out.print(PUBLISHED)
     sweep = sweep_for(pipe, prep, [i / 20 for i in range(21)])
     output.mkdir(parents=True, exist_ok=True)
-    sweep.plot(output / "alpha_sweep.png", "UCM-Captions val")
     example = pipe.search(prep.gallery, [query], alpha=fusion.alpha)[0]
-    html = report_from_prepared(pipe, prep, output, sweep, title="cgrs demo: the embedded default on UCM-Captions val",
-                                fusion=fusion)
+    html = report_from_prepared(pipe, prep, output, sweep, title="cgrs demo: the embedded default on UCM-Captions val")
     elapsed = time.perf_counter() - started
 
     lines = [

@@ -239,27 +239,6 @@ class SweepResult:
             lines += ["", f"Best alpha by mean recall: {self.best(protocol):.2f}", ""]
         return "\n".join(lines)
 
-    def plot(self, path: str | Path, title: str = "") -> None:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-
-        fig, axes = plt.subplots(1, len(self.table), figsize=(5.5 * len(self.table), 4), squeeze=False)
-        for ax, (protocol, values) in zip(axes[0], self.table.items()):
-            for key, series in values.items():
-                line, = ax.plot(self.alphas, series, marker="o", ms=3, label=f"reranked {key}")
-                if key in self.coarse.get(protocol, {}):
-                    ax.axhline(self.coarse[protocol][key], color=line.get_color(), ls=":", lw=1)
-            ax.set_xlabel("alpha (weight of the coarse score)")
-            ax.set_ylabel("recall (%)")
-            ax.set_title(f"{title} [{protocol}]  dotted: coarse")
-            ax.grid(alpha=0.3)
-            ax.legend(fontsize=8)
-        fig.tight_layout()
-        fig.savefig(path, dpi=120)
-        plt.close(fig)
-
 
 def sweep_alpha(pipeline: Pipeline, dataset: Dataset, alphas: Sequence[float], ks: Sequence[int] = DEFAULT_KS,
                 progress: ProgressFactory = _no_progress, prepared: Prepared | None = None) -> SweepResult:

@@ -103,57 +103,6 @@ class RobustnessReport:
             lines.append("")
         return "\n".join(lines).rstrip() + "\n"
 
-    def plot(self, path: str | Path, protocol: str | None = None, title: str = "") -> None:
-        """Top: R@K over severity, one panel per K (solid: the last stage, reranked; dashed: coarse).
-        Bottom: the mean relative drop of each corruption (over its severities), stage by stage."""
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-
-        protocol = protocol or self.protocols[0]
-        stages = self.stages(protocol)
-        first, last = stages[0], stages[-1]
-        names = list(dict.fromkeys(c.name for c in self.corrupted))
-        colours = plt.get_cmap("tab10")
-        fig = plt.figure(figsize=(4.6 * len(self.ks), 8))
-        grid = fig.add_gridspec(2, len(self.ks))
-        for column, k in enumerate(self.ks):
-            ax = fig.add_subplot(grid[0, column])
-            for i, name in enumerate(names):
-                picks = sorted((c for c in self.corrupted if c.name == name), key=lambda c: c.severity)
-                xs = [0] + [c.severity for c in picks]
-                for stage, style in ((last, "-"), (first, "--")):
-                    ys = [self.clean[protocol][stage][k]] + [self.corrupted[c][protocol][stage][k] for c in picks]
-                    ax.plot(xs, ys, style, marker="o", ms=3, color=colours(i % 10),
-                            label=name if stage == last else None, lw=1.5 if stage == last else 1)
-            ax.set_xlabel("severity (0 = clean)")
-            ax.set_ylabel(f"R@{k} (%)")
-            ax.set_title(f"{title} [{protocol}] R@{k}: solid {last}, dashed {first}", fontsize=9)
-            ax.grid(alpha=0.3)
-            if column == len(self.ks) - 1:
-                ax.legend(fontsize=7, loc="best")
-        bars = fig.add_subplot(grid[1, :])
-        width = 0.8 / len(stages)
-        for j, stage in enumerate(stages):
-            drops = [self.drop(protocol, stage, [c for c in self.corrupted if c.name == n]) for n in names]
-            bars.bar(np.arange(len(names)) + (j - (len(stages) - 1) / 2) * width, drops, width, label=stage)
-        bars.set_xticks(np.arange(len(names)), names, fontsize=8)
-        bars.set_ylabel("mean relative drop from clean (%)")
-        bars.set_title(f"[{protocol}] relative drop per corruption, mean over severities and K "
-                       f"(all: {', '.join(f'{s} {self.drop(protocol, s):.1f}%' for s in stages)})", fontsize=9)
-        bars.axhline(0, color="black", lw=0.8)
-        bars.grid(axis="y", alpha=0.3)
-        bars.legend(fontsize=8)
-        fig.tight_layout()
-        fig.savefig(path, dpi=110)
-        plt.close(fig)
-        from PIL import Image
-
-        with Image.open(path) as image:  # a palette PNG: a quarter of the bytes, the same picture to the eye
-            palette = image.convert("RGB").quantize(colors=256)
-        palette.save(path, optimize=True)
-
 
 def _recalls(report) -> Recalls:
     return {protocol: {stage: dict(r.recalls) for stage, r in stages.items()}

@@ -4,13 +4,14 @@ from __future__ import annotations
 
 from collections import defaultdict
 from pathlib import Path
-from typing import Callable, Mapping, Sequence
+from typing import Mapping, Sequence
 
 import numpy as np
 
+from ..data import normalize_sentence
 from ..metrics import first_hit_ranks, recall_at_k
 from ..pipeline.calibrate import image_class
-from ..pipeline.ranking import MISSING_CAPTION_SCORE, extend
+from ..pipeline.ranking import extend
 from .html import write_report
 from .model import QueryExample, RankedImage, ReportData
 
@@ -72,37 +73,42 @@ def per_class_recall(hit_ranks: Mapping[str, np.ndarray], query_classes: Sequenc
     return out
 
 
+def unique_sentences(dataset) -> np.ndarray:
+    """Per query: whether its sentence is the caption of one image only (a sentence shared by several
+    images makes each of them an equally right answer, while the strict protocol counts one)."""
+    keys = [normalize_sentence(q.text) for q in dataset.queries]
+    owners: dict[str, set[str]] = defaultdict(set)
+    for key, query in zip(keys, dataset.queries):
+        owners[key].add(query.source_image or query.query_id)
+    return np.array([len(owners[key]) == 1 for key in keys], dtype=bool)
+
+
 def report_data_from_prepared(pipeline, prep, sweep=None, sample: int = 12, title: str | None = None,
-                              classes: Mapping[str, str] | None = None, fusion=None, seed: int = 0) -> ReportData:
-    """The report's data from ``prepare()``'s ``Prepared`` (text-to-image), at the pipeline's fusion.
+                              classes: Mapping[str, str] | None = None, seed: int = 0) -> ReportData:
+    """The report's data from ``prepare()``'s ``Prepared``, at the pipeline's fusion (``report_from``).
 
     Args:
         pipeline: the ``Pipeline`` that prepared ``prep`` (its captions come from its store).
-        prep: ``cgrs.pipeline.evaluate.prepare(...)``'s result.
+        prep: ``cgrs.pipeline.evaluate.prepare(...)``'s result (image to text too when it holds that direction).
         sweep: an alpha ``SweepResult`` to plot, or None.
         sample: how many queries to show.
         title: the page title (default: the dataset's name).
         classes: image id -> class (default: the id's prefix, e.g. UCM's ``harbor12`` -> ``harbor``).
-        fusion: ``FusionSettings`` to rank with (default: ``resolve_fusion`` for the pipeline's triple).
         seed: the query sample's seed.
 
     Returns:
         a ``ReportData`` for ``write_report``.
     """
-    from ..pipeline.evaluate import score
+    from ..pipeline.evaluate import report_from
 
-    dataset, gallery, cfg = prep.dataset, prep.gallery, pipeline.config
-    if fusion is None:
-        fusion = pipeline.fusion_settings()
-    ks = tuple(prep.ks)
-    results = score(prep, fusion.alpha, fusion.normalization, cfg.top_k)["text_to_image"]
-    ranked = prep.rank_t2i(fusion.alpha, fusion.normalization)
+    dataset, gallery = prep.dataset, prep.gallery
+    evaluation = report_from(pipeline, prep)
+    ranked = prep.rank_t2i(evaluation.fusion["alpha"], evaluation.fusion["normalization"])
     deep = prep.t2i_itc.rows
-    reranked_rows = extend(ranked.rows, deep)
     stages_rows = {"coarse": deep}
     if prep.t2i.rescored:
         stages_rows["rescored"] = extend(prep.t2i.rows, deep)
-    stages_rows["reranked"] = reranked_rows
+    stages_rows["reranked"] = extend(ranked.rows, deep)
 
     curve_ks = list(range(1, deep.shape[1] + 1))
     curves = {protocol: {stage: [float(v) for v in recall_at_k(rows, dataset.relevant_indices(protocol), curve_ks).recalls.values()]
@@ -119,44 +125,35 @@ def report_data_from_prepared(pipeline, prep, sweep=None, sample: int = 12, titl
         for q, query in enumerate(dataset.queries):
             source = query.source_image or (gallery.ids[relevant[q][0]] if relevant[q] else None)
             query_classes.append(class_of.get(source, "?") if source else "?")
-        per_class = per_class_recall(hit_ranks, query_classes, ks)
+        per_class = per_class_recall(hit_ranks, query_classes, prep.ks)
 
-    examples = []
+    unique = unique_sentences(dataset)
+    pool = np.flatnonzero(unique) if unique.sum() >= min(sample, len(unique)) else np.arange(len(unique))
     base = "rescored" if prep.t2i.rescored else "coarse"
     sources = [q.source_image or q.query_id for q in dataset.queries]
-    for q, note in pick_queries(hit_ranks[base], hit_ranks["reranked"], sample, seed, sources):
-        rel = set(relevant[q])
-        before_rows = prep.t2i.rows[q, :SHOW].tolist()
-        after_rows = ranked.rows[q, :SHOW].tolist()
-        captions = pipeline.captions_for([gallery.images[r] for r in after_rows])
-        where = {int(r): j for j, r in enumerate(ranked.rows[q].tolist())}
-
-        def item(row: int, caption: str | None) -> RankedImage:
-            j = where[row]
-            sem = float(ranked.caption[q, j])
-            return RankedImage(gallery.ids[row], Path(gallery.images[row].path), float(ranked.coarse[q, j]),
-                               sem if sem > MISSING_CAPTION_SCORE else None, float(ranked.final[q, j]), caption,
-                               int(ranked.coarse_rank[q, j]), j + 1, row in rel)
-
-        examples.append(QueryExample(dataset.queries[q].query_id, dataset.queries[q].text,
-                                     [gallery.ids[r] for r in relevant[q]],
-                                     [item(r, None) for r in before_rows],
-                                     [item(r, c) for r, c in zip(after_rows, captions)], note))
-
-    ceiling = {}
-    if "strict" in dataset.protocols and all(q.source_image for q in dataset.queries):
-        from ..metrics.ceiling import strict_ceiling
-
-        ceiling = {"strict": {f"R@{k}": float(v) for k, v in strict_ceiling(dataset, ks).items()}}
+    examples = []
+    for i, note in pick_queries(hit_ranks[base][pool], hit_ranks["reranked"][pool], sample, seed, [sources[q] for q in pool]):
+        q = int(pool[i])
+        rel, rows = set(relevant[q]), ranked.rows[q].tolist()
+        shown = [j for j in range(len(rows)) if j < SHOW or ranked.coarse_rank[q, j] <= SHOW]
+        captions = dict(zip(shown, pipeline.captions_for([gallery.images[rows[j]] for j in shown])))
+        hits = ranked.hits(q, gallery.ids, [captions.get(j) for j in range(len(rows))])
+        items = [RankedImage(hit, row in rel, Path(gallery.images[row].path)) for hit, row in zip(hits, rows)]
+        examples.append(QueryExample(dataset.queries[q].query_id, dataset.queries[q].text, [gallery.ids[r] for r in relevant[q]],
+                                     sorted(items, key=lambda item: item.hit.coarse_rank)[:SHOW], items[:SHOW], note))
+    among = (f"the {len(pool)} of {len(unique)} queries whose sentence is the caption of one image only (a sentence "
+             "several images share makes each of them a right answer)" if len(pool) < len(unique) else f"all {len(unique)} queries")
+    moved = bool((hit_ranks[base][pool] != hit_ranks["reranked"][pool]).any())
+    sampling = (f"{len(examples)} queries drawn from {among}" + (": a third where reranking moved the first relevant image up, "
+                "a third where it moved it down, the rest" if moved else ",") + f" at random (seed {seed}), one per source image where possible.")
+    cfg = pipeline.config
     return ReportData(
-        title=title or f"cgrs report: {dataset.name}", dataset=dataset.name, images=len(gallery), queries=len(dataset.queries),
+        title=title or f"cgrs report: {dataset.name}", evaluation=evaluation,
         models={"encoder": pipeline.encoder.id, "captioner": pipeline.captioner.id, "sentence encoder": pipeline.text_encoder.id,
                 **({"rescorer": cfg.rescorer} if cfg.rescorer else {})},
-        alpha=float(fusion.alpha), normalization=str(fusion.normalization), fusion_source=str(fusion.source),
-        top_k=int(prep.t2i.rows.shape[1]), ks=ks,
-        recall={p: {s: {f"R@{k}": float(r.recalls[k]) for k in ks} for s, r in stages.items()} for p, stages in results.items()},
-        ceiling=ceiling, curve_ks=curve_ks, curves=curves, per_class=per_class, per_class_protocol=protocol if per_class else "",
-        sweep=sweep, examples=examples, relevance_protocol=protocol)
+        top_k=int(prep.t2i.rows.shape[1]), curve_ks=curve_ks, curves=curves, per_class=per_class,
+        per_class_protocol=protocol if per_class else "", sweep=sweep, examples=examples, relevance_protocol=protocol,
+        sampling=sampling)
 
 
 def report_from_prepared(pipeline, prep, out_dir: str | Path, sweep=None, sample: int = 12, **options) -> Path:
@@ -177,14 +174,7 @@ def sweep_for(pipeline, prep, alphas: Sequence[float] | None = None):
     return sweep_alpha(pipeline, prep.dataset, alphas, prep.ks, prepared=prep)
 
 
-def write_evaluation_report(pipeline, dataset, out_dir: str | Path, ks: Sequence[int] = (1, 5, 10),
-                            progress: Callable[[str, int], Callable[[int], None]] | None = None,
-                            sample: int = 12) -> Path:
-    """``cgrs evaluate --report DIR``: prepare text-to-image (the stores make this cheap after an
-    evaluation), sweep alpha at the fusion's normalisation, and write the report."""
-    from ..pipeline.evaluate import prepare
-
-    prep = prepare(pipeline, dataset, ks, progress or (lambda _l, _t: (lambda _n: None)), directions=("text_to_image",))
-    fusion = pipeline.fusion_settings()
-    sweep = sweep_for(pipeline, prep)
-    return report_from_prepared(pipeline, prep, out_dir, sweep, sample, fusion=fusion)
+def write_evaluation_report(pipeline, prep, out_dir: str | Path, sample: int = 12) -> Path:
+    """``cgrs evaluate --report DIR``: the report of the evaluation's ``Prepared`` result (no second
+    preparation), with the alpha sweep at the fusion's normalisation."""
+    return report_from_prepared(pipeline, prep, out_dir, sweep_for(pipeline, prep), sample)

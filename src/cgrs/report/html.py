@@ -1,19 +1,30 @@
 """``write_report``: a self-contained HTML report (one page, inline CSS, no script, no network) with its
-PNGs and JPEG thumbnails beside it in one folder, which can be copied or zipped as it is."""
+PNGs and JPEG thumbnails beside it in one folder, which can be copied or zipped as it is.
+
+The page is a Jinja2 template with autoescape on: every text of a query, a caption, an id or a model is
+escaped, never markup; and every text is stripped of absolute paths (a file keeps its name, or its path
+inside the cgrs package), so a report names no install or home folder.
+"""
 
 from __future__ import annotations
 
 import hashlib
-import html
 import re
 from pathlib import Path
 
+import jinja2
+from markupsafe import Markup
+
 from ..errors import DataError
 from . import plots
-from .model import QueryExample, RankedImage, ReportData
+from .model import ReportData
 
 THUMB_SIZE = 160
-CSS = """
+PACKAGE_PARENT = Path(__file__).resolve().parents[2]
+ABSOLUTE_PATH = re.compile(r"(?<![\w.~/<-])/(?:[^\s/;,()'\"<>]+/)+[^\s;,()'\"<>]*")   # two parts at least
+
+TEMPLATE = """<!doctype html><html lang="en"><head><meta charset="utf-8"><title>{{ data.title }}</title>
+<meta name="viewport" content="width=device-width, initial-scale=1"><style>
 body{font-family:system-ui,-apple-system,"Segoe UI",Roboto,sans-serif;margin:0 auto;max-width:1280px;padding:0 20px 40px;color:#222}
 h1{font-size:1.5em;margin:18px 0 4px}h2{font-size:1.2em;margin-top:30px;border-bottom:1px solid #ddd;padding-bottom:4px}
 .meta{color:#555;font-size:.9em;line-height:1.5}.meta code{background:#f3f3f3;padding:0 3px;border-radius:3px}
@@ -31,11 +42,82 @@ img.plot{max-width:100%;border:1px solid #eee;margin:6px 0}
 .cand .cap{color:#333;margin-top:2px;max-height:6.5em;overflow:auto}.cand .cap div{border-top:1px dotted #ccc}
 .noimg{width:160px;height:160px;display:flex;align-items:center;justify-content:center;color:#888}
 .legend{font-size:.85em;color:#555}
+</style></head><body>
+{% macro score(v) %}{{ "-" if v is none else "%.3f"|format(v) }}{% endmacro %}
+{% macro cand(item, after) %}{% set h = item.hit %}{% set move = h.coarse_rank - h.final_rank %}
+<div class="cand{{ ' rel' if item.relevant }}" data-image-id="{{ h.image_id }}"><div class="thumb">
+{%- if thumbs[h.image_id] %}<img src="{{ thumbs[h.image_id] }}" alt="{{ h.image_id }}" width="160" height="160" loading="eager">
+{%- else %}<div class="noimg">no image</div>{% endif %}<span class="badge">#{{ h.final_rank if after else h.coarse_rank }}
+{%- if after and not same_order %} (was #{{ h.coarse_rank }}) {% if move > 0 %}<span class="up">&#9650;{{ move }}</span>
+{%- elif move < 0 %}<span class="down">&#9660;{{ -move }}</span>{% else %}={% endif %}{% endif %}
+{%- if item.relevant %} &#10003; relevant{% endif %}</span></div><div class="id">{{ h.image_id }}</div>
+<div class="scores">coarse {{ score(h.coarse_score if h.rescore is none else h.rescore) }} &middot; caption {{ score(h.caption_score) }}
+&middot; final {{ score(h.final_score) }}</div>
+{%- if after %}<div class="cap" title="caption">{% for line in (h.caption or "").splitlines()|map("trim")|select %}<div>{{ line }}</div>
+{%- else %}<i>no caption</i>{% endfor %}</div>{% endif %}</div>
+{% endmacro %}
+<h1>{{ data.title }}</h1>
+<div class="meta">Dataset <code>{{ ev.dataset }}</code>: {{ ev.images }} images, {{ ev.queries }} queries.
+{% for role, value in data.models.items() %}{{ " &middot; "|safe if not loop.first }}{{ role }} <code>{{ value }}</code>{% endfor %}</div>
+<div class="fusion">Fusion: top-{{ data.top_k }} candidates re-ranked by <b>alpha {{ "%g"|format(fusion.alpha) }}</b> &times; coarse +
+(1 - alpha) &times; caption score, coarse normalisation <code>{{ fusion.normalization }}</code>. Alpha from: <b>{{ fusion.source }}</b>.
+{% if same_order %} alpha 1: captions do not change the order, so the reranked ranking is the coarse one and each is shown once.
+{% elif fusion.alpha <= 0 %} With alpha 0 only the caption score orders the candidates.{% endif %}</div>
+{% for note in data.notes %}<p class="meta">{{ note }}</p>{% endfor %}
+<h2>Recall@K{{ ", coarse vs reranked" if not same_order }}</h2>
+<table class="recall"><tr><th>direction</th><th>protocol</th><th>stage</th>{% for k in ev.ks %}<th>R@{{ k }}</th>{% endfor %}<th>mean</th></tr>
+{% for direction, protocols in ev.results.items() %}{% for protocol, stages in protocols.items() %}
+{% for stage, r in stages.items() if stage not in hidden %}<tr><td class="l">{{ direction|replace("_", " ") }}</td>
+<td class="l">{{ protocol }}</td><td class="l">{{ stage }}{{ " = reranked (alpha 1)" if same_order and loop.last }}</td>
+{% for k in ev.ks %}{% set d = r.recalls[k] - stages["coarse"].recalls[k] %}<td{% if d > 1e-9 %} class="up"{% elif d < -1e-9 %} class="down"{% endif %}>
+{{- "%.2f"|format(r.recalls[k]) }}</td>{% endfor %}<td>{{ "%.2f"|format(r.mean_recall) }}</td></tr>
+{% endfor %}{% if direction == "text_to_image" and protocol in ev.ceiling %}<tr><td class="l">{{ direction|replace("_", " ") }}</td>
+<td class="l">{{ protocol }}</td><td class="l"><i>maximum achievable (duplicate captions)</i></td>
+{% for k in ev.ks %}<td>{{ "%.2f"|format(ev.ceiling[protocol]["R@" ~ k]) }}</td>{% endfor %}<td></td></tr>{% endif %}
+{% endfor %}{% endfor %}</table>
+{% if data.examples %}{% set n = data.examples[0].reranked|length %}
+<h2>Sample queries: {{ "top-%d (alpha 1: captions do not change the order)"|format(n) if same_order else
+"coarse top-%d and reranked top-%d"|format(data.examples[0].coarse|length, n) }}</h2>
+<p class="legend">{{ data.sampling }} Green frame: a relevant image{{ " (%s protocol)"|format(data.relevance_protocol) if data.relevance_protocol }}.
+Badge: {{ "the rank" if same_order else "final rank and the rank before captions" }}. Below each {{ "" if same_order else "reranked " }}image:
+its caption and its scores.</p>
+{% for ex in data.examples %}<div class="query" data-query-id="{{ ex.query_id }}"><div class="text">&ldquo;{{ ex.text }}&rdquo;</div>
+<div class="note">{{ ex.query_id }} &middot; relevant: {{ ex.relevant[:8]|join(", ") or "none" }}
+{{- " (+%d more)"|format(ex.relevant|length - 8) if ex.relevant|length > 8 }}{% if ex.note %} &middot; {{ ex.note }}{% endif %}</div>
+{% if same_order %}<div class="row"><div class="label">top-{{ n }} (coarse = reranked)</div>{% for c in ex.reranked %}{{ cand(c, true) }}{% endfor %}</div>
+{% else %}<div class="row"><div class="label">coarse top-{{ ex.coarse|length }}</div>{% for c in ex.coarse %}{{ cand(c, false) }}{% endfor %}</div>
+<div class="row"><div class="label">reranked top-{{ ex.reranked|length }}</div>{% for c in ex.reranked %}{{ cand(c, true) }}{% endfor %}</div>
+{% endif %}</div>{% endfor %}{% endif %}
+{% if data.curves %}<h2>Recall@K curves{{ ", coarse vs reranked" if not same_order }} (text to image)</h2>
+<img class="plot" src="recall_curves.png" alt="recall@K curves">{% endif %}
+{% if per_class %}{% set stages = ["coarse", "rescored", "reranked"]|reject("in", hidden)|select("in", per_class.values()|first)|list %}
+<h2>Recall per class ({{ data.per_class_protocol }} protocol)</h2><img class="plot" src="per_class.png" alt="recall per class">
+<table class="recall"><tr><th>class</th>{% for s in stages %}{% for k in ev.ks %}<th>{{ s }} R@{{ k }}</th>{% endfor %}{% endfor %}</tr>
+{% for c, values in per_class|dictsort %}<tr><td class="l">{{ c }}</td>{% for s in stages %}{% for k in ev.ks %}
+<td>{{ "%.1f"|format(values[s]["R@" ~ k]) }}</td>{% endfor %}{% endfor %}</tr>{% endfor %}</table>{% endif %}
+{% if data.sweep is not none %}<h2>Alpha sweep</h2>
+<p class="meta">Reranked recall over alpha (alpha = 1 is the coarse ranking; dotted lines: coarse). Best alpha by mean recall on this
+data: {% for p, a in best.items() %}{{ p }} {{ "%g"|format(a) }}{{ ", " if not loop.last }}{% endfor %}. Choosing alpha here would fit it
+to the data it is measured on; the alpha in use comes from {{ fusion.source }}.</p><img class="plot" src="alpha_sweep.png" alt="alpha sweep">{% endif %}
+{% if ev.timings %}<h2>Timings</h2><p class="meta">Each step of the evaluation (seconds; the stores make a rerun cheap: embeddings
+and captions are computed once per image).</p><table class="recall"><tr><th>step</th><th>seconds or count</th></tr>
+{% for step, v in ev.timings.items() %}<tr><td class="l">{{ step|replace("_", " ") }}</td><td>{{ "%.2f"|format(v) if v is float else v }}</td></tr>
+{% endfor %}</table>{% endif %}
+</body></html>
 """
 
 
-def _e(text: object) -> str:
-    return html.escape(str(text), quote=True)
+def _relative(match: re.Match) -> str:
+    path = Path(match.group(0))
+    return path.relative_to(PACKAGE_PARENT).as_posix() if path.is_relative_to(PACKAGE_PARENT) else path.name
+
+
+def _finalize(value: object) -> object:
+    """Every ``{{ }}`` of the page: absolute paths in plain text become a file name (markup passes as it is)."""
+    return value if isinstance(value, Markup) or not isinstance(value, str) else ABSOLUTE_PATH.sub(_relative, value)
+
+
+PAGE = jinja2.Environment(autoescape=True, finalize=_finalize, undefined=jinja2.StrictUndefined).from_string(TEMPLATE)
 
 
 def _thumb_name(image_id: str) -> str:
@@ -57,81 +139,11 @@ def make_thumbnail(source: Path, target: Path, size: int = THUMB_SIZE) -> bool:
     return True
 
 
-def _fmt(value: float | None) -> str:
-    return "-" if value is None else f"{value:.3f}"
-
-
-def _candidate(item: RankedImage, thumbs: dict[str, str | None], after: bool) -> str:
-    src = thumbs.get(item.image_id)
-    image = (f'<img src="{_e(src)}" alt="{_e(item.image_id)}" width="160" height="160" loading="eager">' if src
-             else '<div class="noimg">no image</div>')
-    if after:
-        move = item.coarse_rank - item.final_rank
-        arrow = (f'<span class="up">&#9650;{move}</span>' if move > 0 else f'<span class="down">&#9660;{-move}</span>'
-                 if move < 0 else "=")
-        badge = f"#{item.final_rank} (was #{item.coarse_rank}) {arrow}"
-    else:
-        badge = f"#{item.coarse_rank}"
-    caption = ""
-    if after:
-        lines = [line.strip() for line in (item.caption or "").split("\n") if line.strip()]
-        caption = ('<div class="cap" title="caption">' + "".join(f"<div>{_e(line)}</div>" for line in lines) + "</div>"
-                   if lines else '<div class="cap"><i>no caption</i></div>')
-    if item.relevant:
-        badge += " &#10003; relevant"
-    return (f'<div class="cand{" rel" if item.relevant else ""}" data-image-id="{_e(item.image_id)}">'
-            f'<div class="thumb">{image}<span class="badge">{badge}</span></div>'
-            f'<div class="id">{_e(item.image_id)}</div>'
-            f'<div class="scores">coarse {_fmt(item.coarse_score)} &middot; caption {_fmt(item.caption_score)} '
-            f'&middot; final {_fmt(item.final_score)}</div>{caption}</div>')
-
-
-def _example(example: QueryExample, thumbs: dict[str, str | None]) -> str:
-    rel = ", ".join(example.relevant[:8]) + (f" (+{len(example.relevant) - 8} more)" if len(example.relevant) > 8 else "")
-    return (f'<div class="query" data-query-id="{_e(example.query_id)}"><div class="text">&ldquo;{_e(example.text)}&rdquo;</div>'
-            f'<div class="note">{_e(example.query_id)} &middot; relevant: {_e(rel) or "none"}'
-            f'{" &middot; " + _e(example.note) if example.note else ""}</div>'
-            f'<div class="row"><div class="label">coarse top-{len(example.coarse)}</div>'
-            + "".join(_candidate(c, thumbs, False) for c in example.coarse) + "</div>"
-            f'<div class="row"><div class="label">reranked top-{len(example.reranked)}</div>'
-            + "".join(_candidate(c, thumbs, True) for c in example.reranked) + "</div></div>")
-
-
-def _recall_table(data: ReportData) -> str:
-    keys = [f"R@{k}" for k in data.ks]
-    rows = ["<table class='recall'><tr><th>protocol</th><th>stage</th>" + "".join(f"<th>{k}</th>" for k in keys)
-            + "<th>mean</th></tr>"]
-    for protocol, stages in data.recall.items():
-        coarse = stages.get("coarse", {})
-        for stage, values in stages.items():
-            cells = []
-            for k in keys:
-                v = values.get(k, float("nan"))
-                delta = v - coarse.get(k, v)
-                cls = " class='up'" if stage != "coarse" and delta > 1e-9 else " class='down'" if stage != "coarse" and delta < -1e-9 else ""
-                cells.append(f"<td{cls}>{v:.2f}</td>")
-            mean = sum(values.get(k, 0.0) for k in keys) / len(keys)
-            rows.append(f"<tr><td class='l'>{_e(protocol)}</td><td class='l'>{_e(stage)}</td>{''.join(cells)}<td>{mean:.2f}</td></tr>")
-        if protocol in data.ceiling:
-            cells = "".join(f"<td>{data.ceiling[protocol].get(k, float('nan')):.2f}</td>" for k in keys)
-            rows.append(f"<tr><td class='l'>{_e(protocol)}</td><td class='l'><i>maximum achievable (duplicate captions)</i></td>{cells}<td></td></tr>")
-    rows.append("</table>")
-    return "".join(rows)
-
-
-def _per_class_table(data: ReportData) -> str:
-    keys = [f"R@{k}" for k in data.ks]
-    stages = [s for s in ("coarse", "rescored", "reranked") if any(s in v for v in data.per_class.values())]
-    head = "<tr><th>class</th>" + "".join(f"<th>{_e(s)} {k}</th>" for s in stages for k in keys) + "</tr>"
-    body = "".join(
-        f"<tr><td class='l'>{_e(c)}</td>" + "".join(f"<td>{data.per_class[c].get(s, {}).get(k, float('nan')):.1f}</td>"
-                                                  for s in stages for k in keys) + "</tr>"
-        for c in sorted(data.per_class))
-    return f"<table class='recall'>{head}{body}</table>"
-
-
 def write_report(data: ReportData, out_dir: str | Path) -> Path:
     """Write ``index.html``, its PNGs and the thumbnails into ``out_dir``; returns the HTML file.
+
+    With alpha 1 the reranked order is the coarse order: the page shows one row per query and no
+    reranked stage in the tables and plots, and says why.
 
     Args:
         data: the report's content (``report_from_prepared`` fills it from ``prepare()``'s output).
@@ -139,9 +151,6 @@ def write_report(data: ReportData, out_dir: str | Path) -> Path:
 
     Returns:
         ``out_dir / "index.html"``.
-
-    Example:
-        >>> write_report(ReportData("t", "d", 1, 1, {}, 0.3, "none", "paper default", 20), tmp)  # doctest: +SKIP
     """
     out = Path(out_dir)
     try:
@@ -151,57 +160,26 @@ def write_report(data: ReportData, out_dir: str | Path) -> Path:
     for stale in (out / "thumbs").glob("*.jpg"):     # thumbnails of an earlier report in this folder
         stale.unlink()
     thumbs: dict[str, str | None] = {}
-    for example in data.examples:
-        for item in [*example.coarse, *example.reranked]:
-            if item.image_id in thumbs:
-                continue
-            name = _thumb_name(item.image_id)
+    for item in (item for example in data.examples for item in [*example.coarse, *example.reranked]):
+        name = _thumb_name(item.hit.image_id)
+        if item.hit.image_id not in thumbs:
             ok = item.path is not None and make_thumbnail(Path(item.path), out / "thumbs" / name)
-            thumbs[item.image_id] = f"thumbs/{name}" if ok else None
+            thumbs[item.hit.image_id] = f"thumbs/{name}" if ok else None
 
-    parts = [f"<!doctype html><html lang='en'><head><meta charset='utf-8'><title>{_e(data.title)}</title>"
-             f"<meta name='viewport' content='width=device-width, initial-scale=1'><style>{CSS}</style></head><body>",
-             f"<h1>{_e(data.title)}</h1>",
-             f"<div class='meta'>Dataset <code>{_e(data.dataset)}</code>: {data.images} images, {data.queries} queries "
-             "(text to image). " + " &middot; ".join(f"{_e(role)} <code>{_e(value)}</code>" for role, value in data.models.items())
-             + "</div>",
-             f"<div class='fusion'>Fusion: top-{data.top_k} candidates re-ranked by <b>alpha {data.alpha:g}</b> &times; coarse + "
-             f"(1 - alpha) &times; caption score, coarse normalisation <code>{_e(data.normalization)}</code>. "
-             f"Alpha from: <b>{_e(data.fusion_source)}</b>."
-             + (" With alpha 1 the reranked order is the coarse order: captions are shown but move nothing." if data.alpha >= 1
-                else " With alpha 0 only the caption score orders the candidates." if data.alpha <= 0 else "")
-             + "</div>"]
-    for note in data.notes:
-        parts.append(f"<p class='meta'>{_e(note)}</p>")
-    parts += ["<h2>Recall@K, coarse vs reranked</h2>", _recall_table(data)]
-    if data.examples:
-        parts += [f"<h2>Sample queries: coarse top-{len(data.examples[0].coarse)} and reranked top-"
-                  f"{len(data.examples[0].reranked)}</h2>",
-                  "<p class='legend'>Green frame: a relevant image"
-                  + (f" ({_e(data.relevance_protocol)} protocol)" if data.relevance_protocol else "")
-                  + ". Badge: final rank and the rank before captions. Below each reranked image: the caption that "
-                  "moved it and its scores.</p>"]
-        parts += [_example(example, thumbs) for example in data.examples]
+    ev = data.evaluation
+    same_order = ev.fusion["alpha"] >= 1
+    hidden = ["reranked"] if same_order else []
+    shown = (lambda stages: {stage: v for stage, v in stages.items() if stage not in hidden})
+    per_class = {c: shown(stages) for c, stages in data.per_class.items()}
     if data.curves:
-        plots.recall_curves(data.curve_ks, data.curves, out / "recall_curves.png", data.dataset)
-        parts += ["<h2>Recall@K curves, coarse vs reranked</h2>",
-                  "<img class='plot' src='recall_curves.png' alt='recall@K curves, coarse vs reranked'>"]
-    if data.per_class:
-        metric = f"R@{data.ks[0]}" if len(data.ks) == 1 else f"R@{data.ks[1]}"
-        plots.per_class_bars(data.per_class, metric, out / "per_class.png",
-                             f"{data.dataset}: {metric} per class [{data.per_class_protocol}]")
-        parts += [f"<h2>Recall per class ({_e(data.per_class_protocol)} protocol)</h2>",
-                  "<img class='plot' src='per_class.png' alt='recall per class'>", _per_class_table(data)]
+        plots.recall_curves(data.curve_ks, {p: shown(stages) for p, stages in data.curves.items()}, out / "recall_curves.png", ev.dataset)
+    if per_class:
+        metric = f"R@{ev.ks[0]}" if len(ev.ks) == 1 else f"R@{ev.ks[1]}"
+        plots.per_class_bars(per_class, metric, out / "per_class.png", f"{ev.dataset}: {metric} per class [{data.per_class_protocol}]")
     if data.sweep is not None:
-        plots.alpha_sweep(data.sweep, out / "alpha_sweep.png", data.dataset, chosen=data.alpha)
-        best = {p: data.sweep.best(p) for p in data.sweep.table}
-        parts += ["<h2>Alpha sweep</h2>",
-                  "<p class='meta'>Reranked recall over alpha (alpha = 1 is the coarse ranking; dotted lines: coarse). "
-                  "Best alpha by mean recall on this data: " + ", ".join(f"{_e(p)} {a:g}" for p, a in best.items())
-                  + ". Choosing alpha here would fit it to the data it is measured on; the alpha in use comes from "
-                  f"{_e(data.fusion_source)}.</p>",
-                  "<img class='plot' src='alpha_sweep.png' alt='alpha sweep'>"]
-    parts.append("</body></html>")
+        plots.alpha_sweep(data.sweep, out / "alpha_sweep.png", ev.dataset, chosen=ev.fusion["alpha"])
+    best = {p: data.sweep.best(p) for p in data.sweep.table} if data.sweep is not None else {}
     path = out / "index.html"
-    path.write_text("\n".join(parts), encoding="utf-8")
+    path.write_text(PAGE.render(data=data, ev=ev, fusion=ev.fusion, thumbs=thumbs, same_order=same_order, hidden=hidden,
+                                per_class=per_class, best=best), encoding="utf-8")
     return path

@@ -5,22 +5,21 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+from ..pipeline.ranking import Hit
+
+if TYPE_CHECKING:
+    from ..pipeline.evaluate import EvalReport
 
 
 @dataclass
 class RankedImage:
-    """One candidate as the report shows it: where it was before and after captions, and why."""
+    """One candidate as the report shows it: the search hit, whether it is relevant, and the image file."""
 
-    image_id: str
-    path: Path | None              # the original image (thumbnailed into the report); None: no thumbnail
-    coarse_score: float            # the coarse input of fusion (ITC cosine, or the rescorer's score)
-    caption_score: float | None    # cos(query, caption); None when the image has no caption
-    final_score: float
-    caption: str | None            # the caption that moved it (all lines)
-    coarse_rank: int               # 1-based, before captions
-    final_rank: int                # 1-based, after captions
+    hit: Hit
     relevant: bool = False
+    path: Path | None = None       # the image to thumbnail (None: a placeholder); ``hit.path`` once Hit carries it
 
 
 @dataclass
@@ -39,23 +38,16 @@ class QueryExample:
 class ReportData:
     """Everything ``write_report`` draws.
 
-    ``recall``: protocol -> stage -> ``{"R@K": percent}`` (the tables); ``curves``: protocol -> stage ->
-    recall at each K of ``curve_ks`` (the recall@K plot); ``per_class``: class -> stage -> ``{"R@K": percent}``
-    under ``per_class_protocol``; ``sweep``: a ``cgrs.pipeline.evaluate.SweepResult`` (or None).
+    ``evaluation``: the ``EvalReport`` of the fusion in use (recall of every direction, protocol and stage,
+    the ceiling, the fusion and its source, the timings); ``curves``: protocol -> stage -> text-to-image
+    recall at each K of ``curve_ks``; ``per_class``: class -> stage -> ``{"R@K": percent}`` under
+    ``per_class_protocol``; ``sweep``: a ``cgrs.pipeline.evaluate.SweepResult`` (or None).
     """
 
     title: str
-    dataset: str
-    images: int
-    queries: int
+    evaluation: EvalReport
     models: dict[str, str]                                   # role -> id (encoder, captioner, sentence encoder)
-    alpha: float
-    normalization: str
-    fusion_source: str
     top_k: int
-    ks: tuple[int, ...] = (1, 5, 10)
-    recall: dict[str, dict[str, dict[str, float]]] = field(default_factory=dict)
-    ceiling: dict[str, dict[str, float]] = field(default_factory=dict)
     curve_ks: list[int] = field(default_factory=list)
     curves: dict[str, dict[str, list[float]]] = field(default_factory=dict)
     per_class: dict[str, dict[str, dict[str, float]]] = field(default_factory=dict)
@@ -63,4 +55,5 @@ class ReportData:
     sweep: Any | None = None
     examples: list[QueryExample] = field(default_factory=list)
     relevance_protocol: str = ""                             # what "relevant" means in the examples
+    sampling: str = ""                                       # how the sample queries were picked
     notes: list[str] = field(default_factory=list)
