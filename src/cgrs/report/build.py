@@ -142,7 +142,8 @@ def report_data_from_prepared(pipeline, prep, sweep=None, sample: int = 12, titl
         examples.append(QueryExample(dataset.queries[q].query_id, dataset.queries[q].text, [gallery.ids[r] for r in relevant[q]],
                                      sorted(items, key=lambda item: item.hit.coarse_rank)[:SHOW], items[:SHOW], note))
     among = (f"the {len(pool)} of {len(unique)} queries whose sentence is the caption of one image only (a sentence "
-             "several images share makes each of them a right answer)" if len(pool) < len(unique) else f"all {len(unique)} queries")
+             "several images share makes each of them a right answer)" if len(pool) < len(unique) else f"all {len(unique)} queries"
+             + ("" if unique.all() else f" (only {int(unique.sum())} have a sentence that is the caption of one image only)"))
     moved = bool((hit_ranks[base][pool] != hit_ranks["reranked"][pool]).any())
     sampling = (f"{len(examples)} queries drawn from {among}" + (": a third where reranking moved the first relevant image up, "
                 "a third where it moved it down, the rest" if moved else ",") + f" at random (seed {seed}), one per source image where possible.")
