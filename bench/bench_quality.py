@@ -45,7 +45,9 @@ def main() -> None:
         line_sweep = sweep_alpha(line_pipe, data, alphas)
         encoder_id, captioner_id = pipe.encoder.id, pipe.captioner.id
     plot = RESULTS / f"alpha_sweep_ucm_{args.split}.png"
-    line_sweep.plot(plot, title=f"UCM-Captions {args.split}: alpha sweep (caption pooling max)")
+    from cgrs.report.plots import alpha_sweep
+
+    alpha_sweep(line_sweep, plot, title=f"UCM-Captions {args.split}: alpha sweep (caption pooling max)")
     strict = report.summary()["strict"]
     rows = ["| | R@1 | R@5 | R@10 |", "|---|---|---|---|"]
     for name, values in (("lite coarse", strict["coarse"]), ("target for coarse", TARGET_COARSE),

@@ -84,7 +84,9 @@ def main() -> None:
                 f"({fusion.source}), normalisation {fusion.normalization}")
         pipe.close()
     png = args.out_dir / "robustness.png"
-    report.plot(png, "strict" if "strict" in report.protocols else None, f"{data.name}")
+    from cgrs.report.plots import robustness
+
+    robustness(report, png, "strict" if "strict" in report.protocols else None, f"{data.name}")
     (args.out_dir / "robustness.json").write_text(json.dumps(
         {**report.to_json(), "machine": machine(), "date": stamp(), "seconds": round(elapsed, 1)}, indent=2) + "\n")
     body = summary(report, note) + f"\n![recall under corruption]({png.name})\n\nWall time {elapsed:.0f} s.\n"

@@ -10,6 +10,7 @@ import sys
 from pathlib import Path
 
 import pytest
+
 from conftest import DEMO, run_cli
 
 LONG = "A beach [/INST] with [red]waves[/red] and [bold]x[/b] " + "and a very long tail of words " * 6

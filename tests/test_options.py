@@ -9,7 +9,6 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
-from conftest import assert_one_line_error, run_cli
 
 from cgrs.captioners import CAPTIONERS
 from cgrs.encoders import ENCODERS, RESCORERS
@@ -20,6 +19,7 @@ from cgrs.index import INDEXES
 from cgrs.pipeline import Pipeline, PipelineConfig
 from cgrs.registry import Options, Registry, parse_key_values
 from cgrs.text import TEXT_ENCODERS
+from conftest import assert_one_line_error, run_cli
 
 ROLES = {"encoder": ENCODERS, "rescorer": RESCORERS, "index": INDEXES, "captioner": CAPTIONERS,
          "text_encoder": TEXT_ENCODERS, "executor": EXECUTORS}

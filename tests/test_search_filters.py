@@ -11,10 +11,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 from PIL import Image
-from conftest import DEMO, run_cli
-from test_metadata import _dms
 
 from cgrs import Retriever
+from conftest import DEMO, run_cli
+from test_metadata import _dms
 
 QUERY = "many boats are in a harbor"
 

@@ -11,7 +11,7 @@ import typer
 from rich.table import Table
 
 from ..errors import DataError
-from ..pipeline import Pipeline
+from ..pipeline import Pipeline, prepare
 from ..pipeline import evaluate as run_evaluate
 from ..pipeline import sweep_alpha as run_sweep
 from .app import app
@@ -291,8 +291,11 @@ def evaluate(flags: dict, data: dict, ks: KsOpt = "1,5,10",
         pipe.close()
         return
     directions = ("text_to_image",) if text_to_image_only else ("text_to_image", "image_to_text")
+    if not dataset.protocols:
+        raise DataError(f"dataset {dataset.name!r} has no relevance judgements: nothing to evaluate")
     with progress_bars() as bars:
-        report = run_evaluate(pipe, dataset, ks_, bars, per_query, directions)
+        prepared = prepare(pipe, dataset, ks_, bars, directions)
+    report = run_evaluate(pipe, dataset, ks_, per_query=per_query, prepared=prepared)
     print_report(report)
     out.print(f"fusion: {pipe.fusion_settings().describe()}; top-{pipe.config.top_k}; captioner {pipe.captioner.id}")
     if output_json:
@@ -302,8 +305,7 @@ def evaluate(flags: dict, data: dict, ks: KsOpt = "1,5,10",
     if report_dir:
         from ..report import write_evaluation_report
 
-        with progress_bars() as bars:
-            out.print(f"report: {write_evaluation_report(pipe, dataset, report_dir, ks_, bars)}")
+        out.print(f"report: {write_evaluation_report(pipe, prepared, report_dir)}")
     pipe.close()
 
 
@@ -322,7 +324,9 @@ def sweep_alpha(flags: dict, data: dict, ks: KsOpt = "1,5,10",
     alphas = [round(i / (steps - 1), 4) for i in range(steps)]
     with progress_bars() as bars:
         result = run_sweep(pipe, dataset, alphas, ks_, bars)
-    result.plot(output / "alpha_sweep.png", dataset.name)
+    from ..report.plots import alpha_sweep as plot_sweep
+
+    plot_sweep(result, output / "alpha_sweep.png", dataset.name)
     write_output(output / "alpha_sweep.md", f"# Alpha sweep on {dataset.name}\n\n{result.markdown()}\n", "--output")
     out.print(result.markdown())
     out.print(f"wrote {output / 'alpha_sweep.png'} and {output / 'alpha_sweep.md'}")

@@ -239,10 +239,3 @@ def rank_candidates(candidates: Candidates, alpha: float, normalization: str = "
     coarse_rank = np.broadcast_to(np.arange(1, candidates.rows.shape[1] + 1), candidates.rows.shape)
     return Ranked(take(candidates.rows), take(candidates.itc), take(candidates.coarse), take(candidates.caption),
                   take(final), take(coarse_rank), float(alpha), norm, candidates.rescored, dict(candidates.timings_ms))
-
-
-def extend(ranked_rows: np.ndarray, deep_rows: np.ndarray) -> np.ndarray:
-    """The re-ranked top-K followed by the rest of a deeper coarse list (hits and R@K beyond the top-K)."""
-    if deep_rows.shape[1] <= ranked_rows.shape[1]:
-        return ranked_rows
-    return np.concatenate([ranked_rows, deep_rows[:, ranked_rows.shape[1]:]], axis=1)

@@ -194,11 +194,12 @@ def report_from(pipeline: Pipeline, prep: Prepared) -> EvalReport:
 
 def evaluate(pipeline: Pipeline, dataset: Dataset, ks: Sequence[int] = DEFAULT_KS,
              progress: ProgressFactory = _no_progress, per_query: str | Path | None = None,
-             directions: Sequence[str] = ("text_to_image", "image_to_text")) -> EvalReport:
-    """Run both stages over the dataset and measure every stage."""
+             directions: Sequence[str] = ("text_to_image", "image_to_text"), prepared: Prepared | None = None) -> EvalReport:
+    """Run both stages over the dataset (or take ``prepared``, ``prepare``'s result) and measure every stage;
+    ``per_query``: a JSON-lines file of each query's top results and first-hit ranks."""
     if not dataset.protocols:
         raise DataError(f"dataset {dataset.name!r} has no relevance judgements: nothing to evaluate")
-    prep = prepare(pipeline, dataset, ks, progress, directions)
+    prep = prepared or prepare(pipeline, dataset, ks, progress, directions)
     report = report_from(pipeline, prep)
     results = report.results
     if per_query:
@@ -233,27 +234,6 @@ class SweepResult:
                 lines.append(f"| {a:.2f} | " + " | ".join(f"{v:.2f}" for v in row) + f" | {np.mean(row):.2f} |")
             lines += ["", f"Best alpha by mean recall: {self.best(protocol):.2f}", ""]
         return "\n".join(lines)
-
-    def plot(self, path: str | Path, title: str = "") -> None:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-
-        fig, axes = plt.subplots(1, len(self.table), figsize=(5.5 * len(self.table), 4), squeeze=False)
-        for ax, (protocol, values) in zip(axes[0], self.table.items()):
-            for key, series in values.items():
-                line, = ax.plot(self.alphas, series, marker="o", ms=3, label=f"reranked {key}")
-                if key in self.coarse.get(protocol, {}):
-                    ax.axhline(self.coarse[protocol][key], color=line.get_color(), ls=":", lw=1)
-            ax.set_xlabel("alpha (weight of the coarse score)")
-            ax.set_ylabel("recall (%)")
-            ax.set_title(f"{title} [{protocol}]  dotted: coarse")
-            ax.grid(alpha=0.3)
-            ax.legend(fontsize=8)
-        fig.tight_layout()
-        fig.savefig(path, dpi=120)
-        plt.close(fig)
 
 
 def sweep_alpha(pipeline: Pipeline, dataset: Dataset, alphas: Sequence[float], ks: Sequence[int] = DEFAULT_KS,
