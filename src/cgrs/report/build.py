@@ -151,7 +151,7 @@ def report_data_from_prepared(pipeline, prep, sweep=None, sample: int = 12, titl
         title=title or f"cgrs report: {dataset.name}", evaluation=evaluation,
         models={"encoder": pipeline.encoder.id, "captioner": pipeline.captioner.id, "sentence encoder": pipeline.text_encoder.id,
                 **({"rescorer": cfg.rescorer} if cfg.rescorer else {})},
-        top_k=int(prep.t2i.rows.shape[1]), curve_ks=curve_ks, curves=curves, per_class=per_class,
+        top_k=int(prep.t2i.reranked or prep.t2i.rows.shape[1]), curve_ks=curve_ks, curves=curves, per_class=per_class,
         per_class_protocol=protocol if per_class else "", sweep=sweep, examples=examples, relevance_protocol=protocol,
         sampling=sampling)
 
