@@ -1,4 +1,4 @@
-"""The OpenAI Batch API job (``cgrs caption --batch``) against the local fake server's /v1/files and
+"""The OpenAI Batch API job (``cgrs captions batch ...``) against the local fake server's /v1/files and
 /v1/batches: a full run, per-line errors, an expired, a failed and a cancelled batch, first write
 wins, SIGKILL of a real ``cgrs`` process after upload and after create (the rerun submits nothing
 twice), and the import of a ``vllm run-batch`` output file. No network."""
@@ -180,8 +180,8 @@ def test_sigkill_after_upload_or_create_then_rerun_submits_nothing_twice(tmp_pat
     d = digests(images)
     cache = tmp_path / "cache"
     with FakeOpenAIServer(hold=hold, hold_s=120) as server:
-        cmd = [sys.executable, "-m", "cgrs", "caption", "--data", str(tmp_path / "images"), "--captioner",
-               "openai:gpt-4o", "--base-url", server.base_url, "--cache-dir", str(cache), "--batch"]
+        cmd = [sys.executable, "-m", "cgrs", "captions", "batch", "submit", "--data", str(tmp_path / "images"),
+               "--captioner", "openai:gpt-4o", "--base-url", server.base_url, "--cache-dir", str(cache)]
         env = os.environ | {"OMP_NUM_THREADS": "1"}
         child = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env)
         try:
@@ -230,8 +230,8 @@ def test_import_of_a_vllm_run_batch_output_file(tmp_path, capsys):
     images = make_gallery(tmp_path / "images", 4)
     cache = tmp_path / "cache"
     spec = ["--captioner", "openai:Qwen/Qwen2.5-VL-7B-Instruct", "--max-tokens", "128"]
-    code, out, _ = run_main(["caption", "--data", str(tmp_path / "images"), "--cache-dir", str(cache), *spec,
-                             "--batch-write", str(tmp_path / "requests")], capsys)
+    code, out, _ = run_main(["captions", "batch", "write", str(tmp_path / "requests"), "--data", str(tmp_path / "images"),
+                             "--cache-dir", str(cache), *spec], capsys)
     assert code == 0 and "vllm run-batch" in out
     (request_file,) = sorted((tmp_path / "requests").glob("*.jsonl"))
     output = tmp_path / "results.jsonl"
@@ -288,9 +288,9 @@ def test_cli_dry_run_prints_requests_files_and_both_prices(tmp_path, capsys):
     prices = tmp_path / "prices.json"
     prices.write_text('{"gpt-4o": {"input": 2.5, "output": 10.0}}')
     with FakeOpenAIServer() as server:
-        code, out, _ = run_main(["caption", "--data", str(tmp_path / "images"), "--captioner", "openai:gpt-4o",
-                                 "--base-url", server.base_url, "--cache-dir", str(tmp_path / "cache"), "--batch",
-                                 "--dry-run", "--price-table", str(prices), "--batch-max-requests", "2"], capsys)
+        code, out, _ = run_main(["captions", "batch", "submit", "--data", str(tmp_path / "images"), "--captioner",
+                                 "openai:gpt-4o", "--base-url", server.base_url, "--cache-dir", str(tmp_path / "cache"),
+                                 "--dry-run", "--price-table", str(prices), "--max-requests", "2"], capsys)
         assert server.stats.calls == [] and server.stats.records == []
     assert code == 0 and "5 requests to submit in 3 file(s)" in out and "at batch rates" in out
     plan = json.loads(out[out.index("{"):])

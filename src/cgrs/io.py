@@ -1,14 +1,25 @@
-"""Reading user files with errors that name the file: missing, undecodable, or unparsable."""
+"""Files and text at the edges: reading user files with errors that name the file, writing files all
+or nothing, content hashes, and text made safe to print or store (keys redacted, surrogates escaped)."""
 
 from __future__ import annotations
 
+import contextlib
+import errno
+import hashlib
 import json
+import os
+import re
+import secrets
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
 
 import tomllib
 
-from .errors import DataError
+from .errors import CgrsError, DataError
+
+
+class NoSpaceError(CgrsError, OSError):
+    """The disk (or the quota) is full; the message names the file being written."""
 
 
 def read_text(path: str | Path, what: str = "file") -> str:
@@ -40,3 +51,77 @@ def load_json(path: str | Path, what: str = "file") -> Any:
         return json.loads(text)
     except json.JSONDecodeError as exc:
         raise DataError(f"{path}: invalid JSON ({exc.msg} at line {exc.lineno}, column {exc.colno})") from exc
+
+
+def file_sha256(path: str | Path) -> str:
+    """sha256 (hex) of a file's bytes, read in blocks: image content keys, weight fingerprints, batch files."""
+    with open(path, "rb") as handle:
+        return hashlib.file_digest(handle, "sha256").hexdigest()
+
+
+def is_disk_full(exc: BaseException) -> bool:
+    """Whether an ``OSError`` says the disk or the quota is full."""
+    return isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT)
+
+
+@contextlib.contextmanager
+def atomic_write(path: str | Path) -> Iterator[Path]:
+    """Write ``path`` all or nothing: the block writes the yielded temporary file (same folder, any
+    writer: ``write_text``, ``torch.save``, ``index.save``); then it is fsynced, renamed onto ``path``
+    and the folder fsynced, so a crash leaves the old file or the new one, never a part. On any
+    error the temporary file is removed; a full disk raises ``NoSpaceError`` naming ``path``.
+
+    ``with atomic_write("out.json") as tmp: tmp.write_text(text)``
+    """
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.{secrets.token_hex(4)}.tmp")
+    try:
+        yield tmp
+        fd = os.open(tmp, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+        os.replace(tmp, path)
+        with contextlib.suppress(OSError):  # some file systems cannot fsync a folder
+            folder = os.open(path.parent, os.O_RDONLY)
+            try:
+                os.fsync(folder)
+            finally:
+                os.close(folder)
+    except OSError as exc:
+        if is_disk_full(exc):
+            raise NoSpaceError(f"no space left on device writing {path}") from None
+        raise
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+_USERINFO = re.compile(r"(?<=://)[^/@\s]+@")
+_KEYS = re.compile(r"\bsk-[A-Za-z0-9_\-]{6,}|\b(?i:bearer)\s+[^\s\"',;]+")
+
+
+def clean_text(text: str) -> str:
+    """``text`` with each lone surrogate (an undecodable file name, a ``\\ud800`` JSON escape) written
+    as the six characters ``\\udXXX``; any other text unchanged. Such text can be encoded, printed and
+    stored; it is not reversible for text that already holds that sequence."""
+    return text.encode("utf-8", "backslashreplace").decode("utf-8")
+
+
+def lone_surrogate(text: str) -> str | None:
+    """Why ``text`` is not text a UTF-8 file can hold (``"a lone surrogate U+D800 at character 3"``), or None."""
+    try:
+        text.encode("utf-8")
+        return None
+    except UnicodeEncodeError as exc:
+        return f"a lone surrogate U+{ord(text[exc.start]):04X} at character {exc.start}"
+
+
+def redact(text: str, *keys: str | None) -> str:
+    """``text`` safe to print or store: the ``user:password@`` of every URL removed, API keys
+    (``sk-...``, ``Bearer ...`` and each of ``keys``) replaced by ``***``, lone surrogates escaped
+    (``clean_text``). ``redact("http://u:pw@h/v1 said Bearer sk-abcdef12")`` -> ``"http://h/v1 said ***"``."""
+    for key in keys:
+        if key and len(key) >= 4:
+            text = text.replace(key, "***")
+    return clean_text(_KEYS.sub("***", _USERINFO.sub("", text)))

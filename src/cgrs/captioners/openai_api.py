@@ -10,7 +10,8 @@ every worker), a 4xx that cannot succeed is not retried, and an error that would
 request (a bad key, an unknown model, a server nobody answers at) stops the run.
 
 The API key is read from the environment variable ``api_key_env`` when the client is created:
-it is never part of the config, the captioner id, the store, or a message.
+it is never part of the config, the captioner id, the store, or a message; failure reasons and stop
+messages are redacted (``cgrs.io.redact``: the key, ``sk-...``/``Bearer ...``, a URL's password).
 """
 
 from __future__ import annotations
@@ -32,10 +33,11 @@ from pydantic import Field, field_validator
 
 from ..data.images import load_image
 from ..errors import ImageLoadError
+from ..io import redact
 from ..registry import Options, validate_options
 from .base import CAPTIONERS, Captioner, CaptionJob, CaptionOutcome
 from .prompts import PAPER_MAX_TOKENS, PAPER_PROMPT
-from .ratelimit import WindowLimiter
+from .ratelimit import Clock, WindowLimiter
 from .runner import CaptionAbort
 
 log = logging.getLogger(__name__)
@@ -108,10 +110,6 @@ def gpt4o_image_tokens(width: int, height: int, detail: str | None = None) -> in
     return 85 + 170 * math.ceil(w / 512) * math.ceil(h / 512)
 
 
-class MalformedResponse(Exception):
-    """A 200 answer without a usable chat completion."""
-
-
 class _Retryable(Exception):
     def __init__(self, reason: str, retry_after: float | None = None, pause_all: bool = False,
                  connect: bool = False) -> None:
@@ -153,6 +151,7 @@ class OpenAICaptioner(Captioner):
 
     is_async = True
     batch_size = 1
+    clock = Clock()  # of the rate limits (tests give a fake one)
 
     def __init__(self, config: OpenAIConfig, prompt: str | None = None) -> None:
         self.config = config
@@ -172,7 +171,16 @@ class OpenAICaptioner(Captioner):
         return f"openai:{c.model}?" + "&".join(parts)
 
     def __repr__(self) -> str:  # the config holds no secret; say so by showing it
-        return f"OpenAICaptioner({self.id!r}, base_url={self.config.base_url!r})"
+        return f"OpenAICaptioner({self.id!r}, base_url={self.url!r})"
+
+    @property
+    def url(self) -> str:
+        """The server's URL for messages (without a ``user:password@``)."""
+        return redact(self.config.base_url or "https://api.openai.com/v1")
+
+    def redact(self, text: str) -> str:
+        """``text`` safe to print or store: no API key (this one included), no URL password."""
+        return redact(text, os.environ.get(self.config.api_key_env))
 
     # -- client and per-loop state -------------------------------------------------------------
     def _api_key(self) -> str:
@@ -196,8 +204,8 @@ class OpenAICaptioner(Captioner):
             c = self.config
             self._state = _LoopState(
                 loop=loop, client=client, semaphore=asyncio.Semaphore(c.concurrency),
-                rpm=WindowLimiter(c.rpm, c.rate_window_s) if c.rpm else None,
-                tpm=WindowLimiter(c.tpm, c.rate_window_s) if c.tpm else None)
+                rpm=WindowLimiter(c.rpm, c.rate_window_s, self.clock) if c.rpm else None,
+                tpm=WindowLimiter(c.tpm, c.rate_window_s, self.clock) if c.tpm else None)
         return self._state
 
     async def aclose(self) -> None:
@@ -233,6 +241,16 @@ class OpenAICaptioner(Captioner):
         return request
 
     async def acaption(self, job: CaptionJob) -> CaptionOutcome:
+        """One image, retried as the module says; its failure reason and a stop message are redacted."""
+        try:
+            outcome = await self._acaption(job)
+        except CaptionAbort as exc:
+            raise CaptionAbort(self.redact(str(exc))) from None
+        if outcome.error:
+            outcome.error = self.redact(outcome.error)
+        return outcome
+
+    async def _acaption(self, job: CaptionJob) -> CaptionOutcome:
         state = self._loop_state()
         c = self.config
         try:
@@ -276,7 +294,7 @@ class OpenAICaptioner(Captioner):
                 state.pause_until = max(state.pause_until, time.monotonic() + delay)
             attempt += 1
             self.usage.retries += 1
-            log.debug("retrying %s in %.2fs after %s", job.image_id, delay, retry.reason)
+            log.debug("retrying %s in %.2fs after %s", job.image_id, delay, self.redact(retry.reason))
             await asyncio.sleep(delay)
 
     def _check_reachable(self, state: _LoopState, exc: _Retryable) -> None:
@@ -286,8 +304,7 @@ class OpenAICaptioner(Captioner):
             return
         state.connect_failures += 1
         if not state.answered and state.connect_failures >= self.config.max_connect_failures:
-            url = self.config.base_url or "https://api.openai.com/v1"
-            raise CaptionAbort(f"openai captioner: cannot connect to {url} ({exc.reason}; {state.connect_failures} "
+            raise CaptionAbort(f"openai captioner: cannot connect to {self.url} ({exc.reason}; {state.connect_failures} "
                                f"attempts in a row, none answered): is the server running? check --base-url")
 
     def _count(self, reason: str) -> None:
@@ -340,10 +357,10 @@ class OpenAICaptioner(Captioner):
             return _Retryable(reason, retry_after, pause_all=retry_after is not None)
         if status in (401, 403):
             return CaptionAbort(f"openai captioner: {reason}; check the key in ${self.config.api_key_env} "
-                                f"and base_url {self.config.base_url or 'https://api.openai.com/v1'}")
+                                f"and base_url {self.url}")
         if status == 404:
             return CaptionAbort(f"openai captioner: {reason}; check the model name {self.config.model!r} "
-                                f"and base_url {self.config.base_url or 'https://api.openai.com/v1'}")
+                                f"and base_url {self.url}")
         return _Fatal(reason)
 
     def _parse(self, job: CaptionJob, response: Any) -> CaptionOutcome:
@@ -405,8 +422,3 @@ def openai_captioner(model: str | None = None, prompt: str | None = None, device
     if model:
         options["model"] = model
     return OpenAICaptioner(validate_options(OpenAIConfig, options, "captioner 'openai'"), prompt)
-
-
-def config_summary(captioner: OpenAICaptioner) -> dict[str, Any]:
-    """The captioner's settings for logs and reports (no secret is in them)."""
-    return captioner.config.model_dump() | {"id": captioner.id}

@@ -15,25 +15,30 @@ and submits no image twice:
 4. a finished batch's output and error files are downloaded and every line committed through the
    store (first write wins), a ledger row records its usage -- ``done``. Failed lines, and every
    request of an expired, cancelled or failed batch without a result, are recorded as failures with
-   their reason, and the next ``--batch`` run submits them again.
+   their reason, and the next ``cgrs captions batch submit`` submits them again.
 
 ``vllm run-batch`` reads the same JSONL and writes the same output lines: ``write_request_files``
-writes them for it and ``import_results`` commits its output (``cgrs captions import FILE``).
+writes them for it and ``import_results`` commits its output (``cgrs captions import FILE``). Every
+result line is validated (``ResultLine``) before anything of its file is committed.
 """
 
 from __future__ import annotations
 
 import concurrent.futures
-import hashlib
 import json
 import os
+import re
+import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterable, Iterator
+from typing import Annotated, Any, Callable, Iterable, Iterator
+
+from pydantic import AfterValidator, BaseModel, Field, ValidationError
 
 from ..data.dataset import GalleryImage
 from ..errors import DataError, ImageLoadError
+from ..io import atomic_write, file_sha256, lone_surrogate
 from .base import CaptionJob, CaptionOutcome
 from .openai_api import OpenAICaptioner, image_data_url
 from .runner import CaptionAbort, Price, jobs_for, pending_jobs
@@ -61,9 +66,9 @@ class BatchConfig:
 
     def __post_init__(self) -> None:
         if not 1 <= self.max_requests_per_file <= MAX_REQUESTS_PER_FILE:
-            raise DataError(f"--batch-max-requests must be in 1..{MAX_REQUESTS_PER_FILE}, got {self.max_requests_per_file}")
+            raise DataError(f"--max-requests must be in 1..{MAX_REQUESTS_PER_FILE}, got {self.max_requests_per_file}")
         if not 1_000 <= self.max_bytes_per_file <= MAX_BYTES_PER_FILE:
-            raise DataError(f"--batch-max-mb must be in 0.001..{MAX_BYTES_PER_FILE / 1e6:g}, got {self.max_bytes_per_file / 1e6:g}")
+            raise DataError(f"--max-mb must be in 0.001..{MAX_BYTES_PER_FILE / 1e6:g}, got {self.max_bytes_per_file / 1e6:g}")
         if self.poll_interval_s <= 0 or self.request_timeout_s <= 0 or self.workers < 1:
             raise DataError("batch poll interval and timeout must be > 0 and workers >= 1")
 
@@ -79,41 +84,91 @@ def request_line(captioner: OpenAICaptioner, job: CaptionJob) -> bytes:
     return json.dumps(line, ensure_ascii=False, separators=(",", ":")).encode("utf-8") + b"\n"
 
 
-def parse_result_line(record: dict[str, Any]) -> tuple[str, CaptionOutcome]:
-    """``(custom_id, outcome)`` of one line of a Batch API output or error file (or of ``vllm
-    run-batch`` output): the caption and token usage of a 200 body, else the reason it failed.
-    The outcome's key is the custom id (the caller maps it to the image key)."""
-    if not isinstance(record, dict) or not isinstance(record.get("custom_id"), str):
-        raise ValueError("not a batch result line (no custom_id)")
-    custom_id = record["custom_id"]
-    response = record.get("response") or {}
-    error = record.get("error")
-    status = response.get("status_code", 200 if response.get("body") else None)
-    body = response.get("body")
+def _text(value: str) -> str:
+    if bad := lone_surrogate(value):
+        raise ValueError(f"holds {bad}, which is not text")
+    return value
+
+
+Text = Annotated[str, AfterValidator(_text)]
+
+
+class _Usage(BaseModel):
+    prompt_tokens: int | None = Field(None, ge=0)
+    completion_tokens: int | None = Field(None, ge=0)
+
+
+class _Message(BaseModel):
+    content: Text | None = None
+
+
+class _Choice(BaseModel):
+    message: _Message | None = None
+    finish_reason: str | None = None
+
+
+class _Body(BaseModel):
+    choices: list[_Choice] | None = None
+    usage: _Usage | None = None
+    model: Text | None = None
+    error: dict[str, Any] | str | None = None
+    message: Any = None                  # vLLM's error body: {"object": "error", "message": ...}
+
+
+class _Response(BaseModel):
+    status_code: int | None = None
+    body: _Body | str | None = None
+
+
+class ResultLine(BaseModel):
+    """One line of a Batch API output or error file, or of ``vllm run-batch`` output (other fields are
+    ignored). A line that does not fit (``"response": "oops"``, a token count that is not a number, a
+    caption holding a lone surrogate) is refused whole: none of it is committed."""
+
+    custom_id: Text
+    response: _Response | None = None
+    error: dict[str, Any] | str | None = None
+
+
+def _validation_line(exc: ValidationError) -> str:
+    """The first problem of a refused line: ``response.body.usage.prompt_tokens: Input should be ...``."""
+    error = exc.errors()[0]
+    where = ".".join(str(part) for part in error["loc"] if not str(part).startswith("_") and part != "str")
+    return f"{where or 'the line'}: " + re.sub(r" or instance of \w+", "", error["msg"])
+
+
+def parse_result_line(record: Any) -> tuple[str, CaptionOutcome]:
+    """``(custom_id, outcome)`` of one result line: the caption, token usage and model of a 200
+    body, else the reason it failed. The outcome's key is the custom id (the caller maps it to the
+    image key). A malformed line raises ``ValueError`` (a pydantic ``ValidationError``)."""
+    line = ResultLine.model_validate(record)
+    response, error = line.response or _Response(), line.error
+    body = response.body
     if isinstance(body, str):
         try:
-            body = json.loads(body)
+            body = _Body.model_validate_json(body)
         except ValueError:
-            body = {"error": {"message": body[:300]}}
-    if status == 200 and isinstance(body, dict) and not error:
-        choices = body.get("choices") or []
-        message = (choices[0] or {}).get("message") if choices and isinstance(choices[0], dict) else None
-        text = message.get("content") if isinstance(message, dict) else None
-        usage = body.get("usage") or {}
-        tokens = {"prompt_tokens": usage.get("prompt_tokens"), "completion_tokens": usage.get("completion_tokens")}
-        finish = choices[0].get("finish_reason") if choices else None
-        if not isinstance(text, str):
+            body = _Body(message=body[:300])
+    status = response.status_code if response.status_code is not None else (200 if body else None)
+    custom_id = line.custom_id
+    if status == 200 and body is not None and not error:
+        choice = body.choices[0] if body.choices else None
+        text = choice.message.content if choice and choice.message else None
+        usage = body.usage or _Usage()
+        tokens = {"prompt_tokens": usage.prompt_tokens, "completion_tokens": usage.completion_tokens}
+        finish = choice.finish_reason if choice else None
+        if text is None:
             return custom_id, CaptionOutcome(custom_id, error="malformed response: no choices[0].message.content", **tokens)
         if not text.strip():
             return custom_id, CaptionOutcome(custom_id, error=f"empty caption (finish_reason={finish})", **tokens)
-        return custom_id, CaptionOutcome(custom_id, text=text.strip(), extra={"finish_reason": finish,
-                                                                               "model": body.get("model")}, **tokens)
-    if isinstance(body, dict) and isinstance(body.get("error"), dict):
-        err = body["error"]
+        return custom_id, CaptionOutcome(custom_id, text=text.strip(), extra={"finish_reason": finish, "model": body.model},
+                                         **tokens)
+    if body is not None and body.error:
+        err = body.error if isinstance(body.error, dict) else {"message": body.error}
         code = f" ({err['code']})" if err.get("code") else ""
         return custom_id, CaptionOutcome(custom_id, error=f"HTTP {status}: {str(err.get('message') or '')[:300]}{code}")
-    if isinstance(body, dict) and body.get("message"):  # vLLM's error body: {"object": "error", "message": ...}
-        return custom_id, CaptionOutcome(custom_id, error=f"HTTP {status}: {str(body['message'])[:300]}")
+    if body is not None and body.message:
+        return custom_id, CaptionOutcome(custom_id, error=f"HTTP {status}: {str(body.message)[:300]}")
     if isinstance(error, dict):
         return custom_id, CaptionOutcome(custom_id, error=f"{error.get('code') or 'error'}: {str(error.get('message') or '')[:300]}")
     if error:
@@ -190,7 +245,7 @@ class BatchJob:
     def __init__(self, captioner: OpenAICaptioner, store: CaptionStore, config: BatchConfig | None = None,
                  client: Any = None) -> None:
         if not isinstance(captioner, OpenAICaptioner):
-            raise DataError(f"--batch needs the openai captioner (openai:<model>), not {captioner.id}")
+            raise DataError(f"batch captioning needs the openai captioner (openai:<model>), not {captioner.id}")
         self.captioner, self.store = captioner, store
         self.config = config or BatchConfig()
         self._client = client
@@ -207,22 +262,22 @@ class BatchJob:
         return self._client
 
     def _call(self, what: str, fn: Callable, *args, **kwargs) -> Any:
-        """One Files / Batches call; a failure stops with one line (what is recorded stays: rerun)."""
+        """One Files / Batches call; a failure stops with one (redacted) line (what is recorded stays: rerun)."""
         import openai
 
-        url = self.captioner.config.base_url or "https://api.openai.com/v1"
         try:
             return fn(*args, **kwargs)
         except openai.APIConnectionError as exc:
             cause = f" ({exc.__cause__})" if exc.__cause__ else ""
-            raise CaptionAbort(f"openai batch: cannot reach {url} to {what}: {exc}{cause}; everything done so far "
-                               f"is recorded, rerun the same command to go on") from None
+            raise CaptionAbort(self.captioner.redact(
+                f"openai batch: cannot reach {self.captioner.url} to {what}: {exc}{cause}; everything done so far "
+                f"is recorded, rerun the same command to go on")) from None
         except openai.APIStatusError as exc:
             body = exc.body if isinstance(exc.body, dict) else {}
             error = body.get("error", body) if isinstance(body.get("error", body), dict) else {}
             hint = f"; check the key in ${self.captioner.config.api_key_env}" if exc.status_code in (401, 403) else ""
-            raise CaptionAbort(f"openai batch: {what} failed: HTTP {exc.status_code}: "
-                               f"{str(error.get('message') or exc.message)[:300]}{hint}") from None
+            raise CaptionAbort(self.captioner.redact(f"openai batch: {what} failed: HTTP {exc.status_code}: "
+                                                     f"{str(error.get('message') or exc.message)[:300]}{hint}")) from None
 
     # -- planning -------------------------------------------------------------------------------
     def _todo(self, images: Iterable[GalleryImage]) -> tuple[list[CaptionJob], list[CaptionJob], set[str]]:
@@ -306,18 +361,15 @@ class BatchJob:
             handle.close()
             yield tmp, requests
 
-    def _record_part(self, tmp: Path, requests: list, state: str, folder: Path | None = None) -> dict:
+    def _record_part(self, part: Path, requests: list, state: str, folder: Path | None = None) -> dict:
         """Name the file by its sha256 (and the how-many-th time these bytes are recorded), move it into
-        place and record it with its keys -- before it goes anywhere."""
-        digest = hashlib.sha256()
-        with open(tmp, "rb") as handle:
-            for block in iter(lambda: handle.read(1 << 20), b""):
-                digest.update(block)
-        sha = digest.hexdigest()
+        place durably and record it with its keys -- before it goes anywhere."""
+        sha = file_sha256(part)
         attempt = sum(1 for row in self.store.batch_files() if row["sha256"] == sha)
         key = f"{sha[:16]}-{attempt}"
         path = (folder or self.work_dir) / f"cgrs-{key}.jsonl"
-        os.replace(tmp, path)
+        with atomic_write(path) as tmp:
+            shutil.move(part, tmp)  # the work folder may be on another disk than ``folder``
         row = {"file_key": key, "sha256": sha, "captioner_id": self.captioner.id,
                "prompt_hash": self.captioner.prompt_hash, "state": state, "path": str(path),
                "n_requests": len(requests), "n_bytes": path.stat().st_size, "created_at": time.time()}
@@ -348,7 +400,7 @@ class BatchJob:
             file_id = self._find_uploaded(row) if resume else None
             if file_id is None:
                 path = Path(row["path"] or "")
-                if not path.is_file() or _sha256(path) != row["sha256"]:
+                if not path.is_file() or file_sha256(path) != row["sha256"]:
                     self.store.update_batch_file(row["file_key"], state="abandoned",
                                                  reason=f"request file {path} vanished before upload")
                     return
@@ -469,6 +521,7 @@ class BatchJob:
         for custom_id, request in requests.items():
             outcome = results.get(custom_id) or CaptionOutcome(custom_id, error=reason)
             outcome.key = request["image_key"]
+            outcome.error = outcome.error and self.captioner.redact(outcome.error)
             outcomes.append((outcome, request["image_id"]))
         written, failed = self.store.put_many(self.captioner.id, self.captioner.prompt_hash, outcomes)
         prompt_tokens = sum(o.prompt_tokens or 0 for o, _ in outcomes)
@@ -489,24 +542,17 @@ class BatchJob:
 
 def _batch_reason(batch: Any) -> str:
     """Why a request of this finished batch has no result line."""
+    resubmit = "`cgrs captions batch submit` resubmits it"
     if batch.status == "failed":
         errors = getattr(getattr(batch, "errors", None), "data", None) or []
         first = f"{errors[0].code}: {errors[0].message}" if errors else "no reason given"
         more = f" (and {len(errors) - 1} more)" if len(errors) > 1 else ""
-        return f"batch {batch.id} failed: {first}{more}; rerun with --batch to resubmit"
+        return f"batch {batch.id} failed: {first}{more}; {resubmit}"
     if batch.status == "expired":
-        return f"batch {batch.id} expired (24 h window) before this request ran; rerun with --batch to resubmit"
+        return f"batch {batch.id} expired (24 h window) before this request ran; {resubmit}"
     if batch.status == "cancelled":
-        return f"batch {batch.id} was cancelled before this request ran; rerun with --batch to resubmit"
-    return f"batch {batch.id} {batch.status} without a result for this request; rerun with --batch to resubmit"
-
-
-def _sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as handle:
-        for block in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
+        return f"batch {batch.id} was cancelled before this request ran; {resubmit}"
+    return f"batch {batch.id} {batch.status} without a result for this request; {resubmit}"
 
 
 # -- importing (vllm run-batch) -------------------------------------------------------------------------
@@ -528,13 +574,24 @@ class ImportReport:
         return {k: v for k, v in self.__dict__.items() if k != "failures"} | {"failures": self.failures[:50]}
 
 
+def _made_by(answered: str | None, captioner_id: str) -> bool:
+    """Whether a result naming model ``answered`` can answer a request of ``captioner_id``: the same
+    model, or a dated snapshot of it (``gpt-4o`` -> ``gpt-4o-2024-08-06``); a line naming none passes."""
+    requested = captioner_id.split("?", 1)[0].split(":", 1)[-1]
+    return answered is None or answered == requested or re.fullmatch(re.escape(requested) + r"-\d{4}(-\d{2}-\d{2})?",
+                                                                      answered) is not None
+
+
 def import_results(path: str | Path, store: CaptionStore, captioner_id: str | None = None,
-                   prompt_hash: str | None = None) -> ImportReport:
+                   prompt_hash: str | None = None, any_model: bool = False) -> ImportReport:
     """Commit a Batch API or ``vllm run-batch`` output file through the store (first write wins).
 
     Each line's ``custom_id`` is looked up among the requests cgrs recorded (``write_request_files``
-    or ``--batch``), which say the captioner id and prompt; ``captioner_id`` and ``prompt_hash``
-    name them for a file cgrs did not record (its custom ids must then be image content hashes).
+    or a batch submit), which say the captioner id and prompt. ``captioner_id`` and ``prompt_hash``
+    (both) pick among them, and file the lines of requests cgrs did not record (their custom ids
+    must then be image content hashes); a recorded request is never filed under another prompt. A
+    caption made by another model than its request's is refused unless ``any_model``. Every line is
+    checked before anything is committed; a bad one raises ``DataError`` naming the file and line.
     Example: ``import_results("results.jsonl", store).captioned``."""
     path = Path(path)
     try:
@@ -543,47 +600,52 @@ def import_results(path: str | Path, store: CaptionStore, captioner_id: str | No
         raise DataError(f"batch output file not found: {path}") from None
     except OSError as exc:
         raise DataError(f"cannot read batch output file {path}: {exc}") from None
-    text_lines = raw.split(b"\n")
-    parsed: list[tuple[int, str, CaptionOutcome]] = []
-    for number, line in enumerate(text_lines, 1):
+    parsed: list[tuple[str, str, CaptionOutcome]] = []
+    for number, line in enumerate(raw.split(b"\n"), 1):
+        where = f"{path} line {number}"
         if not line.strip():
             continue
         try:
             record = json.loads(line.decode("utf-8"))
         except UnicodeDecodeError as exc:
-            raise DataError(f"{path} line {number}: not UTF-8 ({exc.reason} at byte {exc.start})") from None
+            raise DataError(f"{where}: not UTF-8 ({exc.reason} at byte {exc.start})") from None
         except ValueError as exc:
-            raise DataError(f"{path} line {number}: not JSON ({exc})") from None
+            raise DataError(f"{where}: not JSON ({exc})") from None
         try:
             custom_id, outcome = parse_result_line(record)
-        except ValueError as exc:
-            raise DataError(f"{path} line {number}: {exc}") from None
-        parsed.append((number, custom_id, outcome))
+        except ValidationError as exc:
+            raise DataError(f"{where}: {_validation_line(exc)}") from None
+        parsed.append((where, custom_id, outcome))
     if not parsed:
         raise DataError(f"{path}: no result lines (expected the JSONL output of a batch)")
     known = store.requests_by_custom_id(c for _, c, _ in parsed)
     groups: dict[tuple[str, str], list[tuple[CaptionOutcome, str | None]]] = {}
-    for number, custom_id, outcome in parsed:
+    for where, custom_id, outcome in parsed:
         rows = known.get(custom_id, [])
         if captioner_id:
-            rows = [r for r in rows if r["captioner_id"] == captioner_id and (not prompt_hash or r["prompt_hash"] == prompt_hash)]
+            mine = [r for r in rows if r["captioner_id"] == captioner_id]
+            rows = [r for r in mine if r["prompt_hash"] == prompt_hash]
+            if mine and not rows:
+                prompts = ", ".join(sorted({r["prompt_hash"] for r in mine}))
+                raise DataError(f"{where}: custom_id {custom_id[:20]!r} was written for {captioner_id} with prompt "
+                                f"{prompts}, not prompt {prompt_hash}: pass --prompt with that prompt's text")
             if not rows:
-                if len(custom_id) != 64 or any(ch not in "0123456789abcdef" for ch in custom_id):
-                    raise DataError(f"{path} line {number}: custom_id {custom_id!r} is neither a request recorded in "
+                if not re.fullmatch(r"[0-9a-f]{64}", custom_id):
+                    raise DataError(f"{where}: custom_id {custom_id[:20]!r} is neither a request recorded in "
                                     f"{store.path} nor an image content hash")
-                if not prompt_hash:
-                    raise DataError(f"{path} line {number}: custom_id {custom_id[:16]}... was not recorded in {store.path}; "
-                                    f"say which prompt it used (--prompt)")
                 rows = [{"image_key": custom_id, "image_id": None, "captioner_id": captioner_id, "prompt_hash": prompt_hash}]
         owners = {(r["captioner_id"], r["prompt_hash"]) for r in rows}
         if not owners:
-            raise DataError(f"{path} line {number}: custom_id {custom_id[:20]!r} is not a request recorded in {store.path}; "
-                            f"pass --captioner (with the options the requests were written with) to import it")
+            raise DataError(f"{where}: custom_id {custom_id[:20]!r} is not a request recorded in {store.path}; "
+                            f"pass --captioner (with the options the requests were written with) and --prompt to import it")
         if len(owners) > 1:
-            names = ", ".join(sorted(c for c, _ in owners))
-            raise DataError(f"{path} line {number}: custom_id {custom_id[:20]!r} was written for several captioners "
-                            f"({names}); pass --captioner to pick one")
+            names = "; ".join(f"{c} with prompt {p}" for c, p in sorted(owners))
+            raise DataError(f"{where}: custom_id {custom_id[:20]!r} was written for {len(owners)} captioners or prompts "
+                            f"({names}); pass --captioner and --prompt to pick one")
         owner, row = owners.pop(), rows[0]
+        if not any_model and not _made_by(outcome.extra.get("model"), owner[0]):
+            raise DataError(f"{where}: the caption was made by model {outcome.extra['model']!r}, but its request was "
+                            f"written for {owner[0]}: pass --captioner naming that model, or --any-model to file it anyway")
         outcome.key = row["image_key"]
         groups.setdefault(owner, []).append((outcome, row["image_id"]))
     report = ImportReport(lines=len(parsed))

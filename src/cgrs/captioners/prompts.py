@@ -6,7 +6,8 @@ from __future__ import annotations
 import hashlib
 from pathlib import Path
 
-from ..io import read_text
+from ..errors import DataError
+from ..io import clean_text, lone_surrogate, read_text
 
 PAPER_PROMPT = (
     "Describe this aerial image for text-based retrieval. First describe the building in the center of "
@@ -26,10 +27,13 @@ def prompt_hash(prompt: str) -> str:
 def resolve_prompt(prompt: str | None) -> str:
     """``None`` -> the paper's prompt; ``@path`` or a ``.txt``/``.md`` path -> the file's text; else the string.
 
-    A missing or unreadable prompt file raises ``DataError`` naming it. ``resolve_prompt("@prompt.txt")``.
+    A missing or unreadable prompt file, or a prompt that is not text (a lone surrogate), raises
+    ``DataError`` naming it. ``resolve_prompt("@prompt.txt")``.
     """
     if prompt is None:
         return PAPER_PROMPT
+    if bad := lone_surrogate(prompt):
+        raise DataError(f"prompt {clean_text(prompt)[:60]!r} holds {bad}, which is not text")
     candidate = prompt[1:] if prompt.startswith("@") else prompt
     path = Path(candidate)
     if prompt.startswith("@") or (len(candidate) < 4096 and "\n" not in candidate and path.suffix in {".txt", ".md"}):

@@ -3,7 +3,8 @@
 A provider's limits (e.g. OpenAI's RPM and TPM) are cheaper to respect than to discover through
 429s. ``WindowLimiter`` admits a request only when the amounts admitted in the last ``window_s``
 seconds plus this one stay within ``limit``; a token reservation made before a request (an
-estimate) can be corrected to the real usage once the response arrives.
+estimate) can be corrected to the real usage once the response arrives. Time comes from a ``Clock``
+(real by default), so tests run the limits on a clock that advances without waiting.
 """
 
 from __future__ import annotations
@@ -12,7 +13,15 @@ import asyncio
 import time
 from collections import deque
 from dataclasses import dataclass
-from typing import Callable
+from typing import Any, Awaitable, Callable
+
+
+@dataclass(frozen=True)
+class Clock:
+    """Where the limiters read the time and wait: the real monotonic clock and ``asyncio.sleep``."""
+
+    monotonic: Callable[[], float] = time.monotonic
+    sleep: Callable[[float], Awaitable[Any]] = asyncio.sleep
 
 
 @dataclass
@@ -31,7 +40,7 @@ class WindowLimiter:
     Bound to the event loop it is first used in; create one per loop.
     """
 
-    def __init__(self, limit: float, window_s: float = 60.0, clock=time.monotonic) -> None:
+    def __init__(self, limit: float, window_s: float = 60.0, clock: Clock = Clock()) -> None:
         if limit <= 0:
             raise ValueError(f"rate limit must be positive, got {limit}")
         if window_s <= 0:
@@ -45,11 +54,6 @@ class WindowLimiter:
     def _expire(self, now: float) -> None:
         while self._log and self._log[0].t <= now - self.window_s:
             self._log.popleft()
-
-    def used(self) -> float:
-        """Units admitted in the current window."""
-        self._expire(self._clock())
-        return sum(r.amount for r in self._log)
 
     def _wait_time(self, amount: float, now: float) -> float:
         self._expire(now)
@@ -70,7 +74,7 @@ class WindowLimiter:
         at each check, so an estimate that improves while waiting (e.g. from real usage) is used."""
         async with self._lock:
             while True:
-                now = self._clock()
+                now = self._clock.monotonic()
                 value = float(amount() if callable(amount) else amount)
                 delay = self._wait_time(value, now)
                 if delay <= 0:
@@ -78,7 +82,7 @@ class WindowLimiter:
                     self._log.append(reservation)
                     return reservation
                 # corrections of earlier reservations may free room sooner: look again regularly
-                await asyncio.sleep(min(delay, self.window_s / 20))
+                await self._clock.sleep(min(delay, self.window_s / 20))
 
     @staticmethod
     def correct(reservation: Reservation, amount: float) -> None:

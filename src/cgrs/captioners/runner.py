@@ -64,9 +64,12 @@ def failure_kind(reason: str) -> str:
     return _ATTEMPTS.sub("", reason or "unknown error").strip()
 
 
-def failure_summary(report, top: int = 3) -> str | None:
-    """One line saying how many images a run (``CaptionRunReport`` or a batch report) left failed
-    and why (the commonest reasons), or None if none failed."""
+RETRY_LIVE = "rerun the same command to retry them"
+
+
+def failure_summary(report, top: int = 3, retry: str = RETRY_LIVE) -> str | None:
+    """One line saying how many images a run (``CaptionRunReport`` or a batch report) left failed,
+    why (the commonest reasons) and how to retry them (``retry``), or None if none failed."""
     if not report.failed:
         return None
     counts = Counter(failure_kind(reason) for _, reason in report.failures)
@@ -74,8 +77,7 @@ def failure_summary(report, top: int = 3) -> str | None:
     more = f"; {len(counts) - top} other reasons" if len(counts) > top else ""
     attempted = getattr(report, "requested", 0) - getattr(report, "cached", 0)
     of = f" of {attempted}" if attempted >= report.failed else ""
-    return (f"{report.failed}{of} images failed ({reasons}{more}); rerun the same command to retry them "
-            f"(`cgrs captions export FILE --failures` lists them)")
+    return f"{report.failed}{of} images failed ({reasons}{more}); {retry} (`cgrs captions export FILE --failures` lists them)"
 
 
 def run_captioner(captioner: Captioner, images: Iterable[GalleryImage], store: CaptionStore,
@@ -94,11 +96,12 @@ def run_captioner(captioner: Captioner, images: Iterable[GalleryImage], store: C
     def commit(outcome: CaptionOutcome) -> None:
         job = by_key.get(outcome.key)
         image_id = job.image_id if job else None
-        if store.put(captioner.id, captioner.prompt_hash, outcome, image_id):
-            report.captioned += 1
-        elif not outcome.ok:
+        written, failed = store.put_many(captioner.id, captioner.prompt_hash, [(outcome, image_id)])
+        report.captioned += written
+        for failure, stored_id in failed:  # the reason as stored (redacted; a caption that is not text)
+            outcome = failure
             report.failed += 1
-            report.failures.append((image_id or outcome.key, outcome.error or "unknown error"))
+            report.failures.append((stored_id or outcome.key, outcome.error))
         report.prompt_tokens += outcome.prompt_tokens or 0
         report.completion_tokens += outcome.completion_tokens or 0
         if progress:

@@ -6,8 +6,15 @@ failures are kept with their reason until a later attempt succeeds. Batch API jo
 (``openai_batch``) record their request files, batch ids and covered keys here before anything is
 sent, and every run (live, batch, import) writes a ledger row with its counts and token usage.
 
+Text is stored as UTF-8. A caption holding a lone surrogate (a VLM answer's ``\\ud800`` escape) is
+refused, never cleaned: that image is recorded as failed with the reason, the run goes on. Image ids,
+failure reasons and notes are stored as ``cgrs.io.clean_text`` writes them (a lone surrogate, as in
+an undecodable file name, becomes the text ``\\udXXX``); reasons and notes are also redacted
+(``cgrs.io.redact``: no URL password, no API key is ever stored).
+
 A damaged file (truncated, overwritten) raises ``CaptionStoreError`` with one line saying how to
-recover: the store is a cache, so move it aside, or ``repair_store`` keeps every readable row.
+recover: the store is a cache, so move it aside, or ``repair_store`` keeps every readable row. A full
+disk says so (``no space left on device``); what was committed before stays consistent.
 """
 
 from __future__ import annotations
@@ -16,6 +23,7 @@ import contextlib
 import datetime
 import json
 import os
+import shutil
 import sqlite3
 import threading
 import time
@@ -25,6 +33,7 @@ from pathlib import Path
 from typing import Any, Iterable, Iterator
 
 from ..errors import CgrsError
+from ..io import atomic_write, clean_text, lone_surrogate, redact
 from .base import CaptionOutcome
 
 SCHEMA = """
@@ -74,10 +83,24 @@ class CaptionStoreError(CgrsError):
     """The caption store file cannot be used (damaged, locked, read-only); the message says what to do."""
 
 
+def _disk_full(path: Path, exc: sqlite3.Error) -> CaptionStoreError | None:
+    """The line for a full disk (SQLite says "disk is full", or "disk I/O error" with under 1 MiB free)."""
+    try:
+        free = shutil.disk_usage(path.parent).free
+    except OSError:
+        free = 1 << 40
+    if "disk is full" in str(exc) or ("disk I/O error" in str(exc) and free < 1 << 20):
+        return CaptionStoreError(f"caption store {path}: no space left on device ({free // 1024} KiB free); free "
+                                 f"some space or use another --cache-dir (what was committed is kept)")
+    return None
+
+
 def _store_error(path: Path, exc: sqlite3.Error) -> CaptionStoreError | None:
     """One actionable line for a SQLite error on ``path``; None for programming errors (re-raised)."""
     if isinstance(exc, (sqlite3.IntegrityError, sqlite3.ProgrammingError, sqlite3.InterfaceError)):
         return None
+    if full := _disk_full(path, exc):
+        return full
     text = str(exc)
     if "locked" in text or "busy" in text:
         return CaptionStoreError(f"caption store {path} is locked by another process ({text}); wait for it to "
@@ -153,7 +176,7 @@ class CaptionStore:
                 self._db = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None, timeout=30)
                 self._db.execute("PRAGMA journal_mode=WAL")
                 self._db.execute("PRAGMA synchronous=NORMAL")
-                self._db.executescript(SCHEMA)
+                self._db.executescript(f"BEGIN; {SCHEMA} COMMIT;")  # every table or none (a full disk)
         except sqlite3.Error as exc:
             if self._db is not None:
                 self._db.close()
@@ -209,25 +232,8 @@ class CaptionStore:
             self._db.execute("INSERT OR IGNORE INTO prompts VALUES (?, ?)", (prompt_hash, prompt))
 
     def put(self, captioner_id: str, prompt_hash: str, outcome: CaptionOutcome, image_id: str | None = None) -> bool:
-        """Commit one outcome. Returns True when a new caption was written (False: already there, or a failure)."""
-        self._writable()
-        now = time.time()
-        with self._locked():
-            if outcome.ok:
-                cursor = self._db.execute(
-                    "INSERT OR IGNORE INTO captions VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
-                    (outcome.key, captioner_id, prompt_hash, outcome.text, image_id,
-                     outcome.prompt_tokens, outcome.completion_tokens, now),
-                )
-                self._db.execute("DELETE FROM failures WHERE image_key=? AND captioner_id=? AND prompt_hash=?",
-                                 (outcome.key, captioner_id, prompt_hash))
-                return cursor.rowcount == 1
-            self._db.execute(
-                "INSERT INTO failures VALUES (?, ?, ?, ?, ?, 1, ?) ON CONFLICT DO UPDATE SET "
-                "reason=excluded.reason, attempts=attempts+1, updated_at=excluded.updated_at",
-                (outcome.key, captioner_id, prompt_hash, outcome.error or "unknown error", image_id, now),
-            )
-            return False
+        """Commit one outcome (``put_many``). Returns True when a new caption was written."""
+        return self.put_many(captioner_id, prompt_hash, [(outcome, image_id)])[0] == 1
 
     def get(self, image_key: str, captioner_id: str, prompt_hash: str) -> str | None:
         with self._locked():
@@ -292,10 +298,11 @@ class CaptionStore:
 
     def for_image_id(self, image_id: str) -> list[StoredCaption]:
         """Captions recorded under a gallery image id (any captioner, any prompt)."""
-        return self._captions_where("image_id", image_id)
+        return self._captions_where("image_id", clean_text(image_id))
 
     def failures_for(self, image_key: str | None = None, image_id: str | None = None) -> list[dict]:
         """Recorded failures of one image, by content hash or by image id."""
+        image_id = None if image_id is None else clean_text(image_id)
         return [f for f in self.failures()
                 if (image_key is not None and f["image_key"] == image_key) or (image_id is not None and f["image_id"] == image_id)]
 
@@ -334,7 +341,7 @@ class CaptionStore:
         settings) and prompt; failures as ``{"failure": reason, ...}`` lines."""
         n = 0
         prompts: dict[str, str | None] = {}
-        with open(path, "w", encoding="utf-8") as out:
+        with atomic_write(path) as tmp, open(tmp, "w", encoding="utf-8") as out:
             for row in self.iter_all():
                 if (captioner_id and not captioner_matches(row.captioner_id, captioner_id)) or (
                         prompt_hash and row.prompt_hash != prompt_hash):
@@ -357,11 +364,16 @@ class CaptionStore:
     def put_many(self, captioner_id: str, prompt_hash: str,
                  outcomes: Iterable[tuple[CaptionOutcome, str | None]]) -> tuple[int, list[tuple[CaptionOutcome, str | None]]]:
         """Commit ``(outcome, image id)`` pairs in one transaction, first write wins. A failure is not
-        recorded for a key that already has a caption (e.g. captioned live meanwhile). Returns the
-        number of new captions and the failures recorded."""
+        recorded for a key that already has a caption (e.g. captioned live meanwhile); a caption that
+        is not text (a lone surrogate) is recorded as a failure. Returns the number of new captions and
+        the failures recorded (with their reasons as stored)."""
         now, written, failed = time.time(), 0, []
         with self._transaction() as db:
             for outcome, image_id in outcomes:
+                image_id = None if image_id is None else clean_text(image_id)
+                if outcome.ok and (bad := lone_surrogate(outcome.text)):
+                    outcome = CaptionOutcome(outcome.key, error=f"the caption holds {bad}, which is not text: refused",
+                                             prompt_tokens=outcome.prompt_tokens, completion_tokens=outcome.completion_tokens)
                 if outcome.ok:
                     cursor = db.execute("INSERT OR IGNORE INTO captions VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
                                         (outcome.key, captioner_id, prompt_hash, outcome.text, image_id,
@@ -373,9 +385,10 @@ class CaptionStore:
                 if db.execute("SELECT 1 FROM captions WHERE image_key=? AND captioner_id=? AND prompt_hash=?",
                               (outcome.key, captioner_id, prompt_hash)).fetchone():
                     continue
+                outcome.error = redact(outcome.error or "unknown error")
                 db.execute("INSERT INTO failures VALUES (?, ?, ?, ?, ?, 1, ?) ON CONFLICT DO UPDATE SET "
                            "reason=excluded.reason, attempts=attempts+1, updated_at=excluded.updated_at",
-                           (outcome.key, captioner_id, prompt_hash, outcome.error or "unknown error", image_id, now))
+                           (outcome.key, captioner_id, prompt_hash, outcome.error, image_id, now))
                 failed.append((outcome, image_id))
         return written, failed
 
@@ -389,7 +402,8 @@ class CaptionStore:
             db.execute(f"INSERT INTO batch_files VALUES ({', '.join('?' * len(BATCH_FILE_COLUMNS))})",
                        tuple(values.get(c) for c in BATCH_FILE_COLUMNS))
             db.executemany("INSERT OR IGNORE INTO batch_requests VALUES (?, ?, ?, ?)",
-                           ((row["file_key"], custom_id, key, image_id) for custom_id, key, image_id in requests))
+                           ((row["file_key"], custom_id, key, image_id if image_id is None else clean_text(image_id))
+                            for custom_id, key, image_id in requests))
 
     def update_batch_file(self, file_key: str, **fields: Any) -> None:
         """Set columns of one recorded request file (committed at once)."""
@@ -397,6 +411,8 @@ class CaptionStore:
         if unknown:
             raise ValueError(f"unknown batch_files columns {sorted(unknown)}")
         fields["updated_at"] = time.time()
+        if fields.get("reason"):
+            fields["reason"] = redact(fields["reason"])
         self._writable()
         with self._locked():
             self._db.execute(f"UPDATE batch_files SET {', '.join(f'{k}=?' for k in fields)} WHERE file_key=?",
@@ -460,7 +476,7 @@ class CaptionStore:
             db.execute("INSERT INTO runs (kind, captioner_id, prompt_hash, started_at, finished_at, requested, captioned, "
                        "failed, prompt_tokens, completion_tokens, batch_id, note) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
                        (kind, captioner_id, prompt_hash, started_at, time.time(), requested, captioned, failed,
-                        prompt_tokens, completion_tokens, batch_id, note))
+                        prompt_tokens, completion_tokens, batch_id, note and redact(note)))
             if done_file:
                 db.execute("UPDATE batch_files SET state='done', updated_at=? WHERE file_key=?", (time.time(), done_file))
 
@@ -519,7 +535,7 @@ def check_store(path: str | Path) -> StoreCheck:
         db = _open_readonly(path)
     except sqlite3.Error as exc:
         report.problem = str(exc)
-        return report
+        return _unless_disk_full(report, exc)
     try:
         verdict = [row[0] for row in db.execute("PRAGMA integrity_check(5)").fetchall()]
         if verdict != ["ok"]:
@@ -528,12 +544,20 @@ def check_store(path: str | Path) -> StoreCheck:
         for table in TABLES:
             if table in present:
                 report.rows[table] = sum(1 for _ in db.execute(f"SELECT * FROM {table}"))
-        if "captions" not in present and report.ok:
+        if present and "captions" not in present and report.ok:  # no table at all: an empty store
             report.problem = "no captions table: not a cgrs caption store"
     except sqlite3.Error as exc:
         report.problem = report.problem or str(exc)
+        _unless_disk_full(report, exc)
     finally:
         db.close()
+    return report
+
+
+def _unless_disk_full(report: StoreCheck, exc: sqlite3.Error) -> StoreCheck:
+    """``report``, unless the error is a full disk (the store may be intact): that is raised."""
+    if full := _disk_full(report.path, exc):
+        raise full from None
     return report
 
 
@@ -592,13 +616,15 @@ def _padded_copy(path: Path) -> Path:
 
 @dataclass
 class RepairReport:
-    """What ``repair_store`` kept (rows per table) and where the damaged file went."""
+    """What ``repair_store`` kept (rows per table) and where the damaged file went (None: it was intact)."""
 
     path: Path
-    moved_to: Path
+    moved_to: Path | None
     kept: dict[str, int] = field(default_factory=dict)
 
     def line(self) -> str:
+        if self.moved_to is None:
+            return f"caption store {self.path} is intact: nothing to repair, nothing changed"
         kept = ", ".join(f"{n} {table}" for table, n in self.kept.items() if n) or "nothing was readable"
         return f"repaired caption store {self.path}: kept {kept}; the damaged file is at {self.moved_to}"
 
@@ -606,10 +632,10 @@ class RepairReport:
 def repair_store(path: str | Path) -> RepairReport:
     """Copy every readable row of a damaged caption store into a fresh one at the same path; the
     damaged file (and its -wal/-shm) is moved aside to ``<name>.damaged-<time>``. Lost captions are
-    simply made again by the next run. Example: ``repair_store(".cgrs-cache/captions.sqlite").kept``."""
+    simply made again by the next run. An intact store (``check_store``) is left untouched. Example: ``repair_store(".cgrs-cache/captions.sqlite").kept``."""
     path = Path(path)
-    if not path.is_file():
-        raise CaptionStoreError(f"caption store not found: {path} (pass --store or --cache-dir)")
+    if check_store(path).ok:  # nothing to repair: the file is left as it is
+        return RepairReport(path, None)
     fresh = path.with_name(path.name + ".repairing")
     for leftover in (fresh, Path(f"{fresh}-wal"), Path(f"{fresh}-shm")):
         leftover.unlink(missing_ok=True)

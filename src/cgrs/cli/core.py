@@ -1,4 +1,4 @@
-"""The pipeline commands: index, caption, search, evaluate, sweep-alpha, demo."""
+"""The pipeline commands: index, search, evaluate, sweep-alpha, demo (``caption`` is in captions.py)."""
 
 from __future__ import annotations
 
@@ -14,16 +14,6 @@ from ..pipeline import Pipeline
 from ..pipeline import evaluate as run_evaluate
 from ..pipeline import sweep_alpha as run_sweep
 from .app import app
-from .captions import (
-    BatchCancelOpt,
-    BatchMaxMbOpt,
-    BatchMaxRequestsOpt,
-    BatchOpt,
-    BatchStatusOpt,
-    BatchWriteOpt,
-    PollIntervalOpt,
-    WaitOpt,
-)
 from .common import (
     AlphaOpt,
     CacheOpt,
@@ -50,7 +40,6 @@ from .common import (
     check_output_file,
     check_query_text,
     check_range,
-    console,
     load_dataset,
     out,
     print_report,
@@ -102,88 +91,6 @@ def index(config: ConfigOpt = None, data: DataOpt = None, split: SplitOpt = None
         report = run_check_recall(gallery.index, gallery.vectors, query_vectors, k=10)
         source = f"{len(texts)} dataset queries" if texts else f"{report.n_queries} gallery rows as queries"
         out.print(f"{report.line()} [{source}]")
-
-
-@app.command()
-def caption(config: ConfigOpt = None, data: DataOpt = None, split: SplitOpt = None, queries: QueriesOpt = None,
-            image_root: ImageRootOpt = None, captioner: CaptionerOpt = None, prompt: PromptOpt = None,
-            encoder: EncoderOpt = None, top_k: TopKOpt = None, cache_dir: CacheOpt = None, device: DeviceOpt = None,
-            executor: ExecutorOpt = None,
-            ray_address: Annotated[Optional[str], typer.Option("--ray-address", help="Ray cluster for --executor ray: auto, ray://host:10001, host:port (default: RAY_ADDRESS, else a new local cluster)")] = None,
-            num_gpus: Annotated[Optional[float], typer.Option("--num-gpus", help="GPUs per Ray actor (--executor ray; fractions share a GPU)")] = None,
-            gallery_only: Annotated[bool, typer.Option("--gallery-only", help="caption the whole gallery ahead of time (cost bounded by the gallery, not queries x K)")] = False,
-            dry_run: Annotated[bool, typer.Option("--dry-run", help="say how many images would be captioned (and the token/cost bound), caption nothing")] = False,
-            option: Annotated[Optional[list[str]], typer.Option("--captioner-option", "-O", help="captioner setting KEY=VALUE (repeatable)")] = None,
-            concurrency: Annotated[Optional[int], typer.Option("--concurrency", help="requests in flight (API captioners)")] = None,
-            rpm: Annotated[Optional[int], typer.Option("--rpm", help="requests per minute limit")] = None,
-            tpm: Annotated[Optional[int], typer.Option("--tpm", help="tokens per minute limit")] = None,
-            base_url: Annotated[Optional[str], typer.Option("--base-url", help="OpenAI-compatible server (vLLM, Ollama, LM Studio, llama.cpp)")] = None,
-            api_key_env: Annotated[Optional[str], typer.Option("--api-key-env", help="environment variable holding the API key (default OPENAI_API_KEY)")] = None,
-            batch_size: Annotated[Optional[int], typer.Option("--batch-size", help="images per batch (local models)")] = None,
-            max_tokens: Annotated[Optional[int], typer.Option("--max-tokens", help="caption length limit (the paper: 256)")] = None,
-            price_table: Annotated[Optional[Path], typer.Option("--price-table", help="JSON/TOML {model: {input, output}} in dollars per 1M tokens")] = None,
-            batch: BatchOpt = False, batch_status: BatchStatusOpt = False, batch_cancel: BatchCancelOpt = False,
-            batch_write: BatchWriteOpt = None, wait: WaitOpt = False, poll_interval: PollIntervalOpt = 30.0,
-            batch_max_requests: BatchMaxRequestsOpt = 50_000, batch_max_mb: BatchMaxMbOpt = 200.0) -> None:
-    """Caption images into the caption store: the whole gallery, or the top-K candidates of the dataset's queries.
-    With --batch (openai captioner) through the OpenAI Batch API; a run that leaves failed images exits 1."""
-    from ..captioners.runner import add_cost, captioner_model, failure_summary, load_price_table, plan_captioning, price_for
-    from ..registry import parse_key_values
-    from .captions import caption_batch
-
-    for value, flag in ((concurrency, "--concurrency"), (rpm, "--rpm"), (tpm, "--tpm"), (batch_size, "--batch-size"),
-                        (max_tokens, "--max-tokens")):
-        check_range(value, flag, low=1)
-    check_range(num_gpus, "--num-gpus", low=0)
-    settings = build_config(config, captioner=captioner).captioner_options
-    settings.update({k: v for k, v in {"concurrency": concurrency, "rpm": rpm, "tpm": tpm, "base_url": base_url,
-                                       "api_key_env": api_key_env, "batch_size": batch_size}.items() if v is not None})
-    spec = build_config(config, captioner=captioner).captioner
-    if max_tokens is not None:
-        settings["max_new_tokens" if spec.startswith("transformers") else "max_tokens"] = max_tokens
-    settings.update(parse_key_values(option))
-    from ..executors import with_options
-
-    pipe = Pipeline(with_options(build_config(config, cache="write", captioner=captioner, prompt=prompt, encoder=encoder, top_k=top_k,
-                                              cache_dir=cache_dir, device=device, executor=executor,
-                                              captioner_options=settings or None),
-                                 {"ray_address": ray_address, "num_gpus": num_gpus}))
-    dataset = load_dataset(data, split, queries, image_root)
-    if gallery_only or not dataset.queries:
-        images = dataset.images
-        scope = "the gallery"
-    else:
-        with progress_bars() as bars:
-            gallery = pipe.build_index(dataset.images, bars("embed gallery", pipe.pending_embeddings(dataset.images)))
-        candidates = pipe.candidates(gallery, [q.text for q in dataset.queries], captions=False)
-        images = [gallery.images[r] for r in sorted(set(candidates.rows.ravel().tolist()))]
-        scope = f"the top-{pipe.config.top_k} candidates of {len(dataset.queries)} queries"
-    cap = pipe.captioner
-    price = price_for(captioner_model(cap), load_price_table(price_table)) if price_table else None
-    if batch or batch_status or batch_cancel or batch_write is not None:
-        caption_batch(pipe, images, scope, price, dry_run=dry_run, status_only=batch_status, cancel=batch_cancel,
-                      write_dir=batch_write, wait=wait, poll_interval=poll_interval, max_requests=batch_max_requests,
-                      max_mb=batch_max_mb)
-        pipe.close()
-        return
-    plan = plan_captioning(cap, images, pipe.caption_store, price)
-    out.print(f"{plan.requested} distinct images ({scope}); {plan.cached} already captioned by {cap.id}; "
-              f"{plan.to_caption} to caption ({plan.failed_before} failed before)")
-    if dry_run:
-        out.print_json(json.dumps(plan.as_dict()))
-        return
-    with progress_bars() as bars:
-        report = pipe.caption(images, bars("caption", plan.to_caption))
-    if price_table and price is None:
-        console.print(f"no price for model {captioner_model(cap)!r} in {price_table}: cost not computed")
-    out.print_json(json.dumps(add_cost(report, price).as_dict()))
-    usage = getattr(cap, "usage", None)
-    if usage:
-        out.print_json(json.dumps(usage if isinstance(usage, dict) else getattr(usage, "__dict__", str(usage)), default=str))
-    pipe.close()
-    if failure_summary(report):  # a run that leaves failed images says how many and why, and exits 1
-        console.print(f"error: {failure_summary(report)}", markup=False, highlight=False, soft_wrap=True)
-        raise typer.Exit(1)
 
 
 @app.command()
