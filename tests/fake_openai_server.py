@@ -9,7 +9,9 @@ the image's digest (``digest_of(data_url)``); an image with no script (or an exh
 Actions: ``ok``, ``429`` (with ``Retry-After: retry_after``), ``429ms`` (``retry-after-ms``),
 ``500``, ``503``, ``400``, ``401``, ``slow`` (waits ``slow_s`` before answering, past the client's
 timeout), ``malformed`` (200 with a broken JSON body), ``nochoices`` (200, JSON without choices),
-``empty`` (200, empty caption), ``drop`` (closes the connection without answering).
+``empty`` (200, empty caption), ``drop`` (closes the connection without answering), ``surrogate``
+(200, a caption holding a lone surrogate, as a ``\\ud800`` JSON escape), ``400auth`` (400 whose
+message echoes the request's Authorization header and its bare key, as careless servers do).
 
 The Batch API too: ``/v1/files`` (multipart upload, list, retrieve, content) and ``/v1/batches``
 (create, list, retrieve, cancel). A batch is validated when created (every line needs a unique
@@ -244,7 +246,8 @@ class FakeOpenAIServer:
                 return False
             if action == "drop":
                 return False
-            status, extra_headers, content = self._reply(action, payload, prompt, digest, record)
+            status, extra_headers, content = self._reply(action, payload, prompt, digest, record,
+                                                         headers.get("authorization", ""))
             record.status = status
             await self._write(writer, status, content, extra_headers)
             return True
@@ -253,10 +256,12 @@ class FakeOpenAIServer:
             with self._lock:
                 self.stats.in_flight -= 1
 
-    def _reply(self, action, payload, prompt, digest, record):
-        if action in ("ok", "slow", "empty"):
+    def _reply(self, action, payload, prompt, digest, record, authorization=""):
+        if action in ("ok", "slow", "empty", "surrogate"):
             text = "" if action == "empty" else (
                 f"A large building in the centre ({digest[:8]}) with a parking lot on its right and trees below.")
+            if action == "surrogate":
+                text = "A roof \ud800 and trees"
             record.prompt_tokens = 85 + len(prompt) // 4
             record.completion_tokens = len(text.split())
             return 200, {}, {
@@ -277,6 +282,10 @@ class FakeOpenAIServer:
             return int(action), {}, {"error": {"message": "The server had an error while processing your request.", "type": "server_error"}}
         if action == "400":
             return 400, {}, {"error": {"message": "Invalid image data", "type": "invalid_request_error", "code": "invalid_image"}}
+        if action == "400auth":
+            key = authorization.removeprefix("Bearer ")
+            return 400, {}, {"error": {"message": f"request with header 'Authorization: {authorization}' refused: "
+                                                  f"key {key} is not allowed", "type": "invalid_request_error"}}
         if action == "401":
             return 401, {}, {"error": {"message": "Incorrect API key provided", "type": "invalid_request_error", "code": "invalid_api_key"}}
         if action == "malformed":

@@ -202,3 +202,107 @@ def test_read_only_store_serves_captions_and_refuses_writes_before_any_work(tmp_
                 assert store.read_only and store.count() == 2
         finally:
             path.parent.chmod(0o755)
+
+
+def test_repair_leaves_an_intact_store_as_it_is(tmp_path, capsys):
+    db = tmp_path / "captions.sqlite"
+    before = _filled_store(db, n=50)
+    code, out, _ = _run_main(["captions", "repair", "--store", str(db)], capsys)
+    assert code == 0 and "intact" in out and "nothing changed" in out
+    assert db.read_bytes() == before and not list(tmp_path.glob("*.damaged-*"))
+
+
+def test_a_file_name_that_is_not_utf8_is_captioned_shown_and_exported(tmp_path, demo_dir, capsys):
+    """``caf\\xe9.jpg`` (Latin-1 bytes): the id the data layer gives it is stored, shown and exported."""
+    from cgrs.data import open_dataset
+
+    folder = tmp_path / "images"
+    folder.mkdir()
+    source = sorted((demo_dir / "images").iterdir())[:2]
+    (folder / os.fsdecode(b"caf\xe9.jpg")).write_bytes(source[0].read_bytes())
+    (folder / "plain.jpg").write_bytes(source[1].read_bytes())
+    images = open_dataset(folder).images
+    db = tmp_path / "captions.sqlite"
+
+    class Plain(Flaky):
+        def caption_batch(self, jobs):
+            return [CaptionOutcome(j.key, text=f"a caption of {j.path.stat().st_size} bytes") for j in jobs]
+
+    with CaptionStore(db) as store:
+        report = run_captioner(Plain(), images, store)
+        assert (report.captioned, report.failed) == (2, 0)
+        odd = next(i for i in images if i.image_id.startswith("caf"))
+        assert len(store.for_image_id(odd.image_id)) == 1
+    code, out, _ = _run_main(["captions", "show", odd.image_id, "--store", str(db)], capsys)
+    assert code == 0 and f"a caption of {odd.path.stat().st_size} bytes" in out
+    code, out, _ = _run_main(["captions", "export", "-", "--store", str(db)], capsys)
+    assert code == 0 and len(out.splitlines()) == 2
+
+
+def _fill(folder: Path) -> Path:
+    """Fill the file system of ``folder`` to the last byte; returns the filler file (delete it to free the disk)."""
+    filler = folder / "filler"
+    fd = os.open(filler, os.O_WRONLY | os.O_CREAT)
+    try:
+        while True:
+            os.write(fd, b"x" * 4096)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+    return filler
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """A folder on its own 1 MiB file system (a tmpfs: root only, else the test is skipped)."""
+    disk = tmp_path / "disk"
+    disk.mkdir()
+    if os.geteuid() != 0 or subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(disk)],
+                                           capture_output=True).returncode:
+        pytest.skip("cannot mount a small tmpfs here (test_a_full_disk_is_named_not_called_damaged covers it)")
+    try:
+        yield disk
+    finally:
+        subprocess.run(["umount", str(disk)], check=True)
+
+
+def test_a_full_disk_says_no_space_left_and_keeps_what_was_committed(small_disk, capsys):
+    from cgrs.captioners.store import CaptionStoreError
+
+    db = small_disk / "captions.sqlite"
+    with CaptionStore(db) as store:
+        store.put_many("cap", "ph", [(CaptionOutcome(f"k{i}", text=f"caption {i}"), f"img{i}") for i in range(20)])
+    filler = _fill(small_disk)
+    code, out, err = _run_main(["captions", "check", "--store", str(db)], capsys)
+    assert code == 2 and f"caption store {db}: no space left on device" in err and "damaged" not in err, err
+    with pytest.raises(CaptionStoreError, match="no space left on device"):
+        with CaptionStore(db) as store:
+            store.put_many("cap", "ph", [(CaptionOutcome(f"n{i}", text="x" * 200), f"new{i}") for i in range(500)])
+    fresh = small_disk / "fresh" / "captions.sqlite"
+    with pytest.raises(CaptionStoreError, match=f"caption store {fresh}: no space left on device"):
+        CaptionStore(fresh)
+    filler.unlink()
+    code, out, _ = _run_main(["captions", "check", "--store", str(db)], capsys)
+    assert code == 0 and "is intact: 20 captions" in out  # what was committed before is all there
+
+
+def test_a_full_disk_is_named_not_called_damaged(tmp_path, capsys, monkeypatch):
+    """The same without a tmpfs: SQLite's "disk I/O error" on a disk with nothing free."""
+    import shutil
+
+    from cgrs.captioners import store as store_module
+    from cgrs.captioners.store import CaptionStoreError
+
+    db = tmp_path / "captions.sqlite"
+    _filled_store(db, n=5)
+    monkeypatch.setattr(store_module.shutil, "disk_usage", lambda path: shutil._ntuple_diskusage(1 << 20, 1 << 20, 0))
+
+    def connect(*args, **kwargs):
+        raise sqlite3.OperationalError("disk I/O error")
+
+    monkeypatch.setattr(sqlite3, "connect", connect)
+    with pytest.raises(CaptionStoreError, match=f"caption store {tmp_path / 'new.sqlite'}: no space left on device"):
+        CaptionStore(tmp_path / "new.sqlite")
+    code, _, err = _run_main(["captions", "check", "--store", str(db)], capsys)
+    assert code == 2 and "no space left on device" in err and "damaged" not in err

@@ -18,7 +18,7 @@ import pytest
 from PIL import Image
 
 sys.path.insert(0, str(Path(__file__).parent))
-from cgrs.captioners import CAPTIONERS, CaptionStore, run_captioner  # noqa: E402
+from cgrs.captioners import CAPTIONERS, CaptionStore, prompt_hash, run_captioner  # noqa: E402
 from cgrs.captioners.openai_api import image_data_url  # noqa: E402
 from cgrs.captioners.openai_batch import BatchConfig, BatchJob, import_results, parse_result_line  # noqa: E402
 from cgrs.captioners.runner import Price  # noqa: E402
@@ -242,6 +242,7 @@ def test_import_of_a_vllm_run_batch_output_file(tmp_path, capsys):
     assert [line for line in err.splitlines() if line.startswith("error:")] == [
         line for line in err.splitlines() if line.strip()]
     assert "1 images failed (1 x HTTP 400: image too small)" in err
+    assert "cgrs captions batch write" in err and "rerun the same command" not in err  # how to resubmit them
     captioner = CAPTIONERS.create("openai:Qwen/Qwen2.5-VL-7B-Instruct", max_tokens=128)
     with CaptionStore(cache / "captions.sqlite") as store:
         assert store.get(images[0].key, captioner.id, captioner.prompt_hash).startswith("caption number")
@@ -296,3 +297,85 @@ def test_cli_dry_run_prints_requests_files_and_both_prices(tmp_path, capsys):
     plan = json.loads(out[out.index("{"):])
     assert plan["est_cost_batch"] == pytest.approx(plan["est_cost_live"] / 2) and plan["est_cost_live"] > 0
     assert plan["example_request"]["body"]["max_tokens"] == 256
+
+
+def _recorded_requests(tmp_path, store, images, spec="openai:gpt-4o-mini", prompt=None) -> list[dict]:
+    """Request lines cgrs wrote (and recorded) for ``images``, as `vllm run-batch` would read them."""
+    captioner = CAPTIONERS.create(spec, base_url="http://127.0.0.1:1/v1", **({"prompt": prompt} if prompt else {}))
+    folder = tmp_path / f"requests-{captioner.prompt_hash}"
+    return [json.loads(line) for p in BatchJob(captioner, store).write_request_files(images, folder)
+            for line in p.read_text().splitlines()]
+
+
+def _result(request: dict, body: dict | None = None, **fields) -> dict:
+    """A 200 result line answering ``request`` (``body`` replaces parts of the usual body)."""
+    usual = {"model": request["body"]["model"], "choices": [{"message": {"content": "a caption"}, "finish_reason": "stop"}],
+             "usage": {"prompt_tokens": 300, "completion_tokens": 20}}
+    return {"custom_id": request["custom_id"], "response": {"status_code": 200, "body": usual | (body or {})}} | fields
+
+
+MALFORMED = {
+    "response-text": {"response": "oops"},
+    "response-list": {"response": [1, 2]},
+    "choices-object": {"body": {"choices": {"a": 1}}},
+    "usage-list": {"body": {"usage": [1]}},
+    "tokens-text": {"body": {"usage": {"prompt_tokens": "abc", "completion_tokens": 3}}},
+    "caption-surrogate": {"body": {"choices": [{"message": {"content": "a roof \ud800 here"}}]}},
+}
+
+
+@pytest.mark.parametrize("case", MALFORMED, ids=list(MALFORMED))
+def test_import_refuses_a_malformed_line_whole_and_commits_nothing(tmp_path, capsys, case):
+    images = make_gallery(tmp_path / "images", 3)
+    cache = tmp_path / "cache"
+    with CaptionStore(cache / "captions.sqlite") as store:
+        requests = _recorded_requests(tmp_path, store, images)
+    bad = MALFORMED[case]
+    lines = [_result(requests[0]), _result(requests[1], bad.get("body"), **{k: v for k, v in bad.items() if k != "body"})]
+    output = tmp_path / "results.jsonl"
+    output.write_text("".join(json.dumps(line) + "\n" for line in lines))
+    code, _, err = run_main(["captions", "import", str(output), "--cache-dir", str(cache)], capsys)
+    (line,) = [x for x in err.splitlines() if x.strip()]
+    assert code == 2 and line.startswith(f"error: {output} line 2: ") and "Traceback" not in err, err
+    with CaptionStore(cache / "captions.sqlite") as store:  # not even line 1: the file is refused whole
+        assert store.count() == 0 and store.failures() == [] and [r for r in store.runs() if r["kind"] == "import"] == []
+
+
+def test_import_refuses_a_caption_of_another_model_and_names_the_prompts(tmp_path, capsys):
+    images = make_gallery(tmp_path / "images", 2)
+    cache = tmp_path / "cache"
+    output = tmp_path / "results.jsonl"
+    with CaptionStore(cache / "captions.sqlite") as store:
+        requests = _recorded_requests(tmp_path, store, images)
+    mini = CAPTIONERS.create("openai:gpt-4o-mini")
+
+    # a line made by another model is not filed under the requests it answers
+    output.write_text(json.dumps(_result(requests[0], {"model": "llava-1.5-7b"})) + "\n")
+    code, _, err = run_main(["captions", "import", str(output), "--cache-dir", str(cache)], capsys)
+    assert code == 2 and f"{output} line 1" in err and "llava-1.5-7b" in err and "--any-model" in err
+    # a dated snapshot of the requested model is the same model; --any-model files any
+    output.write_text(json.dumps(_result(requests[0], {"model": "gpt-4o-mini-2024-07-18"})) + "\n"
+                      + json.dumps(_result(requests[1], {"model": "llava-1.5-7b"})) + "\n")
+    code, out, _ = run_main(["captions", "import", str(output), "--cache-dir", str(cache), "--any-model"], capsys)
+    assert code == 0 and "2 new captions" in out
+    with CaptionStore(cache / "captions.sqlite") as store:
+        assert store.count(mini.id, mini.prompt_hash) == 2
+
+    # the same images requested under two prompts: the error names both prompt hashes and --prompt
+    images = make_gallery(tmp_path / "more", 3)[2:]
+    with CaptionStore(cache / "captions.sqlite") as store:
+        a = _recorded_requests(tmp_path, store, images, prompt="prompt A")
+        _recorded_requests(tmp_path, store, images, prompt="prompt B")
+    hashes = [prompt_hash("prompt A"), prompt_hash("prompt B")]
+    output.write_text(json.dumps(_result(a[0])) + "\n")
+    code, _, err = run_main(["captions", "import", str(output), "--cache-dir", str(cache)], capsys)
+    assert code == 2 and all(h in err for h in hashes) and "--prompt" in err
+    # --captioner without --prompt does not file them under the default prompt: it names the recorded ones
+    spec = ["--captioner", "openai:gpt-4o-mini"]
+    code, _, err = run_main(["captions", "import", str(output), "--cache-dir", str(cache), *spec], capsys)
+    assert code == 2 and all(h in err for h in hashes) and "--prompt" in err
+    code, out, _ = run_main(["captions", "import", str(output), "--cache-dir", str(cache), *spec, "--prompt", "prompt A"], capsys)
+    assert code == 0 and "1 new captions" in out
+    with CaptionStore(cache / "captions.sqlite") as store:
+        assert store.count(mini.id, prompt_hash("prompt A")) == 1
+        assert store.count(mini.id, mini.prompt_hash) == 2  # nothing more under the default prompt

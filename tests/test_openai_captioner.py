@@ -8,6 +8,8 @@ requests and tokens per window.
 
 from __future__ import annotations
 
+import asyncio
+import json
 import logging
 import sys
 import time
@@ -19,6 +21,7 @@ from PIL import Image
 sys.path.insert(0, str(Path(__file__).parent))
 from cgrs.captioners import CAPTIONERS, CaptionStore, run_captioner  # noqa: E402
 from cgrs.captioners.openai_api import OpenAICaptioner, gpt4o_image_tokens, image_data_url  # noqa: E402
+from cgrs.captioners.ratelimit import WindowLimiter  # noqa: E402
 from cgrs.captioners.runner import CaptionAbort, Price, add_cost, load_price_table, plan_captioning, price_for  # noqa: E402
 from cgrs.data.dataset import GalleryImage  # noqa: E402
 from cgrs.errors import DataError  # noqa: E402
@@ -116,33 +119,66 @@ def test_requests_in_flight_never_exceed_concurrency(tmp_path):
     assert elapsed >= 6 * 0.15 * 0.95  # 24 requests, 4 at a time
 
 
-def test_requests_per_window_stay_under_rpm(tmp_path):
+class FakeClock:
+    """Time that passes only when a limiter waits, and at once: the limits are checked without
+    waiting for them (only the limiter's lock holder sleeps, so the waits add up)."""
+
+    def __init__(self) -> None:
+        self.now = 0.0
+
+    def monotonic(self) -> float:
+        return self.now
+
+    async def sleep(self, seconds: float) -> None:
+        self.now += max(seconds, 0.0)
+        await asyncio.sleep(0)
+
+
+@pytest.fixture
+def admitted(monkeypatch) -> list:
+    """Every reservation a limiter admits (its time, and its amount as corrected later)."""
+    seen = []
+    acquire = WindowLimiter.acquire
+
+    async def spy(self, amount=1.0):
+        seen.append(await acquire(self, amount))
+        return seen[-1]
+
+    monkeypatch.setattr(WindowLimiter, "acquire", spy)
+    return seen
+
+
+def max_in_window(reservations, window_s: float) -> float:
+    return max(sum(r.amount for r in reservations if first.t <= r.t < first.t + window_s) for first in reservations)
+
+
+def test_requests_per_window_stay_under_rpm(tmp_path, admitted):
     images = make_gallery(tmp_path, 15)
-    with FakeOpenAIServer(latency=0.01) as server, CaptionStore(tmp_path / "c.sqlite") as store:
-        start = time.perf_counter()
-        report = run_captioner(captioner(server, concurrency=8, rpm=5, rate_window_s=1.0), images, store)
-        elapsed = time.perf_counter() - start
-    assert report.captioned == 15
-    assert server.stats.max_in_window(0.9) <= 5  # measured at the server (arrival times)
-    assert elapsed >= 2.0  # 15 requests at 5 per second: three windows
+    with FakeOpenAIServer() as server, CaptionStore(tmp_path / "c.sqlite") as store:
+        cap = captioner(server, concurrency=8, rpm=5, rate_window_s=1.0)
+        cap.clock = FakeClock()
+        report = run_captioner(cap, images, store)
+    assert report.captioned == 15 and len(server.stats.records) == len(admitted) == 15
+    assert max_in_window(admitted, 1.0) <= 5
+    assert cap.clock.now >= 2.0  # 15 requests at 5 per second: three windows
 
 
-def test_tokens_per_window_stay_under_tpm(tmp_path):
+def test_tokens_per_window_stay_under_tpm(tmp_path, admitted):
     images = make_gallery(tmp_path, 8)
     prompt = "Describe the centre building."
-    tokens = lambda r: r.prompt_tokens + r.completion_tokens  # noqa: E731
-    with FakeOpenAIServer(latency=0.01) as server, CaptionStore(tmp_path / "c.sqlite") as store:
+    with FakeOpenAIServer() as server, CaptionStore(tmp_path / "c.sqlite") as store:
         cap = CAPTIONERS.create("openai:gpt-4o", prompt=prompt, base_url=server.base_url, concurrency=8,
                                 max_tokens=20, tpm=400, rate_window_s=1.0)
+        cap.clock = FakeClock()
         # before any answer the estimate is an upper bound (prompt + image tokens + max_tokens)
         assert sum(cap.estimate_tokens((64, 48))) == len(prompt) // 4 + 10 + gpt4o_image_tokens(64, 48) + 20
-        start = time.perf_counter()
         report = run_captioner(cap, images, store)
-        elapsed = time.perf_counter() - start
-    per_request = tokens(server.stats.records[0])
+    per_request = server.stats.records[0].prompt_tokens + server.stats.records[0].completion_tokens
     assert report.captioned == 8 and per_request > 100
-    assert server.stats.max_in_window(0.9, tokens) <= 400
-    assert elapsed >= (8 * per_request - 400) / 400 * 0.9
+    # each reservation was corrected to what the server reported
+    assert sorted(r.amount for r in admitted) == sorted(r.prompt_tokens + r.completion_tokens for r in server.stats.records)
+    assert max_in_window(admitted, 1.0) <= 400
+    assert cap.clock.now >= (8 * per_request - 400) / 400 * 0.9
 
 
 def test_api_key_comes_from_the_environment_and_is_never_kept(tmp_path, monkeypatch, caplog):
@@ -326,3 +362,101 @@ def test_a_run_that_leaves_failed_images_exits_1_and_says_why(tmp_path, capsys):
         assert code == 1 and "1 of 3 images failed (1 x HTTP 400: Invalid image data (invalid_image))" in line
         code, _, err = run_main(args, capsys)  # the rerun retries it, and this time it succeeds
         assert code == 0 and error_lines(err) == []
+
+
+def test_a_caption_that_is_not_text_fails_that_image_and_the_run_goes_on(tmp_path, capsys):
+    """A VLM answer holding a lone surrogate (a ``\\ud800`` escape) is one failed image with the reason."""
+    (tmp_path / "images").mkdir()
+    images = make_gallery(tmp_path / "images", 4)
+    d = digests(images)
+    with FakeOpenAIServer(script={d[1]: ["surrogate"]}) as server:
+        code, _, err = run_main(["caption", "--data", str(tmp_path / "images"), "--captioner", "openai:gpt-4o",
+                                 "--base-url", server.base_url, "--cache-dir", str(tmp_path / "cache")], capsys)
+    (line,) = error_lines(err)
+    assert code == 1 and "1 of 4 images failed" in line and "lone surrogate U+D800" in line
+    with CaptionStore(tmp_path / "cache" / "captions.sqlite") as store:
+        cap = CAPTIONERS.create("openai:gpt-4o")
+        assert store.count(cap.id, cap.prompt_hash) == 3
+        (failure,) = store.failures()
+        assert failure["image_id"] == "img001" and "lone surrogate" in failure["reason"]
+
+
+def test_credentials_in_the_url_or_a_server_error_are_never_printed_or_stored(tmp_path, capsys, monkeypatch):
+    (tmp_path / "images").mkdir()
+    images = make_gallery(tmp_path / "images", 3)
+    d = digests(images)
+    cache = tmp_path / "cache"
+    # a password in --base-url: not in the error line, not in the run ledger
+    url = f"http://someone:PASSW0RD@127.0.0.1:{_free_port()}/v1"
+    code, out, err = run_main(["caption", "--data", str(tmp_path / "images"), "--captioner", "openai:gpt-4o",
+                               "--base-url", url, "--cache-dir", str(cache)], capsys)
+    assert code == 2 and "cannot connect to http://127.0.0.1:" in err
+    with CaptionStore(cache / "captions.sqlite") as store:
+        assert store.runs()[-1]["note"].startswith("stopped")
+    # a server that echoes the key (as a Bearer header and bare): redacted wherever it is printed or stored
+    secrets = ["sk-test-0a1b2c3d4e5f6a7b8c9d", "localkey-7c1e9a2b5d"]
+    for n, secret in enumerate(secrets):
+        monkeypatch.setenv("CGRS_TEST_KEY", secret)
+        with FakeOpenAIServer(script={d[0]: ["400auth"]}) as server:
+            code, out2, err2 = run_main(["caption", "--data", str(tmp_path / "images"), "--captioner", "openai:gpt-4o",
+                                         "--base-url", server.base_url, "--api-key-env", "CGRS_TEST_KEY",
+                                         "--cache-dir", str(cache), "-O", f"tag=run{n}"], capsys)
+        assert code == 1 and "refused" in err2 and "***" in err2
+        out, err = out + out2, err + err2
+    with CaptionStore(cache / "captions.sqlite") as store:
+        reasons = [f["reason"] for f in store.failures()]
+        assert len(reasons) == 2 and all("Authorization: ***" in r and "key *** is not" in r for r in reasons)
+        store.export_jsonl(tmp_path / "all.jsonl", include_failures=True)
+    stored = b"".join(p.read_bytes() for p in [*cache.rglob("*"), tmp_path / "all.jsonl"] if p.is_file())
+    for text in ("PASSW0RD", *secrets):
+        assert text not in out and text not in err and text.encode() not in stored, text
+
+
+def _store_with(cache: Path, rows) -> None:
+    """A caption store holding ``(captioner id, prompt, image id, image key, caption or None, reason)`` rows."""
+    from cgrs.captioners import CaptionOutcome, prompt_hash
+
+    with CaptionStore(cache / "captions.sqlite") as store:
+        for cap_id, prompt, image_id, key, caption, reason in rows:
+            store.remember_prompt(prompt_hash(prompt), prompt)
+            store.put(cap_id, prompt_hash(prompt), CaptionOutcome(key, text=caption, error=reason), image_id)
+            store.record_run("live", cap_id, prompt_hash(prompt), 0.0, requested=1, note=reason)
+
+
+def test_captions_commands_print_model_text_literally_and_whole(tmp_path):
+    """Captions, ids and reasons with square brackets print as they are (never rich markup), and the
+    listings keep each id whole on one line at 80 columns and in a pipe."""
+    from conftest import run_cli
+
+    cache = tmp_path / "cache"
+    long_id = "openai:gpt-4o?max_tokens=256&temperature=0&longest_side=768&jpeg_quality=90&tag=a-long-server-name"
+    caption = "A beach [/INST] with waves [red]and[/red] sand"
+    _store_with(cache, [(long_id, "describe", "x[/b]", "k" * 64, caption, None),
+                        (long_id, "describe", "y[bold]", "j" * 64, None, "HTTP 400: [bold]bad[/] image")])
+    env = {"COLUMNS": "80"}
+    shown = run_cli(["captions", "show", "x[/b]", "--cache-dir", cache], env)
+    assert shown.code == 0 and caption in shown.stdout and "x[/b]" in shown.stdout, shown.output
+    failed = run_cli(["captions", "show", "y[bold]", "--cache-dir", cache], env)
+    assert failed.code == 0 and "HTTP 400: [bold]bad[/] image" in failed.stdout, failed.output
+    for command in ("stats", "runs"):
+        listed = run_cli(["captions", command, "--cache-dir", cache], env)
+        assert listed.code == 0 and any(long_id in line for line in listed.stdout.splitlines()), listed.output
+    runs = run_cli(["captions", "runs", "--cache-dir", cache], env)
+    assert "HTTP 400: [bold]bad[/] image" in runs.stdout
+    exported = run_cli(["captions", "export", "-", "--cache-dir", cache, "--failures"], env)
+    assert [json.loads(line).get("caption") for line in exported.stdout.splitlines()] == [caption, None]
+
+
+def test_captions_show_takes_a_file_name_and_caption_transfer_shows_no_prompt(tmp_path, monkeypatch):
+    from cgrs.captioners import PAPER_PROMPT
+    from conftest import run_cli
+
+    cache = tmp_path / "cache"
+    _store_with(cache, [("retrieval:k10-n3-consensus@ref-0123456789ab", PAPER_PROMPT, "beach00", "k" * 64, "sand", None),
+                        ("openai:gpt-4o?max_tokens=256", PAPER_PROMPT, "beach00", "k" * 64, "a beach", None)])
+    monkeypatch.chdir(tmp_path)  # beach00.jpg is not a file here: a file name of the gallery
+    shown = run_cli(["captions", "show", "beach00.jpg", "--cache-dir", cache])
+    assert shown.code == 0 and "none (caption transfer takes no prompt)" in shown.stdout, shown.output
+    assert shown.stdout.count(PAPER_PROMPT[:40]) == 1  # only under the GPT caption
+    as_json = json.loads(run_cli(["captions", "show", "beach00", "--cache-dir", cache, "--json"]).stdout)
+    assert [c["prompt"] for c in as_json["captions"]] == [None, PAPER_PROMPT]

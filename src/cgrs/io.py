@@ -4,7 +4,6 @@ or nothing, content hashes, and text made safe to print or store (keys redacted,
 from __future__ import annotations
 
 import contextlib
-import errno
 import hashlib
 import json
 import os
@@ -15,11 +14,7 @@ from typing import Any, Iterator
 
 import tomllib
 
-from .errors import CgrsError, DataError
-
-
-class NoSpaceError(CgrsError, OSError):
-    """The disk (or the quota) is full; the message names the file being written."""
+from .errors import DataError
 
 
 def read_text(path: str | Path, what: str = "file") -> str:
@@ -59,21 +54,17 @@ def file_sha256(path: str | Path) -> str:
         return hashlib.file_digest(handle, "sha256").hexdigest()
 
 
-def is_disk_full(exc: BaseException) -> bool:
-    """Whether an ``OSError`` says the disk or the quota is full."""
-    return isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT)
-
-
 @contextlib.contextmanager
-def atomic_write(path: str | Path) -> Iterator[Path]:
-    """Write ``path`` all or nothing: the block writes the yielded temporary file (same folder, any
-    writer: ``write_text``, ``torch.save``, ``index.save``); then it is fsynced, renamed onto ``path``
-    and the folder fsynced, so a crash leaves the old file or the new one, never a part. On any
-    error the temporary file is removed; a full disk raises ``NoSpaceError`` naming ``path``.
+def atomic_file(path: str | Path) -> Iterator[Path]:
+    """Write ``path`` all or nothing: the block writes the yielded temporary file (same folder; any
+    writer: ``write_text``, ``torch.save``, ``index.save``, a rename); then it is fsynced, renamed onto
+    ``path`` and the folder fsynced, so a crash leaves the old file or the new one, never a part. The
+    folder is created if missing; on any error the temporary file is removed and the error raised.
 
-    ``with atomic_write("out.json") as tmp: tmp.write_text(text)``
+    ``with atomic_file("out.npy") as tmp: numpy.save(tmp, array)``
     """
     path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{secrets.token_hex(4)}.tmp")
     try:
         yield tmp
@@ -83,18 +74,21 @@ def atomic_write(path: str | Path) -> Iterator[Path]:
         finally:
             os.close(fd)
         os.replace(tmp, path)
-        with contextlib.suppress(OSError):  # some file systems cannot fsync a folder
-            folder = os.open(path.parent, os.O_RDONLY)
-            try:
-                os.fsync(folder)
-            finally:
-                os.close(folder)
-    except OSError as exc:
-        if is_disk_full(exc):
-            raise NoSpaceError(f"no space left on device writing {path}") from None
-        raise
     finally:
         tmp.unlink(missing_ok=True)
+    with contextlib.suppress(OSError):  # some file systems cannot fsync a folder
+        folder = os.open(path.parent, os.O_RDONLY)
+        try:
+            os.fsync(folder)
+        finally:
+            os.close(folder)
+
+
+def atomic_write(path: str | Path, data: str | bytes) -> Path:
+    """Write ``data`` (text as UTF-8) to ``path`` all or nothing (``atomic_file``); returns ``path``."""
+    with atomic_file(path) as tmp:
+        tmp.write_bytes(data.encode("utf-8") if isinstance(data, str) else data)
+    return Path(path)
 
 
 _USERINFO = re.compile(r"(?<=://)[^/@\s]+@")

@@ -38,7 +38,7 @@ from pydantic import AfterValidator, BaseModel, Field, ValidationError
 
 from ..data.dataset import GalleryImage
 from ..errors import DataError, ImageLoadError
-from ..io import atomic_write, file_sha256, lone_surrogate
+from ..io import atomic_file, file_sha256, lone_surrogate
 from .base import CaptionJob, CaptionOutcome
 from .openai_api import OpenAICaptioner, image_data_url
 from .runner import CaptionAbort, Price, jobs_for, pending_jobs
@@ -211,7 +211,7 @@ class BatchReport:
 
 @dataclass
 class BatchPlan:
-    """What ``--batch`` would submit (``--dry-run``): requests, files, tokens, live and batch price."""
+    """What ``cgrs captions batch submit --dry-run`` would submit: requests, files, tokens, live and batch price."""
 
     captioner_id: str
     requested: int
@@ -368,7 +368,7 @@ class BatchJob:
         attempt = sum(1 for row in self.store.batch_files() if row["sha256"] == sha)
         key = f"{sha[:16]}-{attempt}"
         path = (folder or self.work_dir) / f"cgrs-{key}.jsonl"
-        with atomic_write(path) as tmp:
+        with atomic_file(path) as tmp:
             shutil.move(part, tmp)  # the work folder may be on another disk than ``folder``
         row = {"file_key": key, "sha256": sha, "captioner_id": self.captioner.id,
                "prompt_hash": self.captioner.prompt_hash, "state": state, "path": str(path),

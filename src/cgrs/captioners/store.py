@@ -33,7 +33,7 @@ from pathlib import Path
 from typing import Any, Iterable, Iterator
 
 from ..errors import CgrsError
-from ..io import atomic_write, clean_text, lone_surrogate, redact
+from ..io import atomic_file, clean_text, lone_surrogate, redact
 from .base import CaptionOutcome
 
 SCHEMA = """
@@ -341,7 +341,7 @@ class CaptionStore:
         settings) and prompt; failures as ``{"failure": reason, ...}`` lines."""
         n = 0
         prompts: dict[str, str | None] = {}
-        with atomic_write(path) as tmp, open(tmp, "w", encoding="utf-8") as out:
+        with atomic_file(path) as tmp, open(tmp, "w", encoding="utf-8") as out:
             for row in self.iter_all():
                 if (captioner_id and not captioner_matches(row.captioner_id, captioner_id)) or (
                         prompt_hash and row.prompt_hash != prompt_hash):

@@ -108,6 +108,11 @@ def _captioner_config(config: Optional[Path], captioner: Optional[str], option: 
     return build_config(config, cache=cache, captioner=captioner, captioner_options=options or None, **flags)
 
 
+def _dataset(data: dict[str, Any]):
+    """The dataset the data flags name (``data``, ``split``, ``queries``, ``image_root``)."""
+    return load_dataset(data["data"], data["split"], data["queries"], data["image_root"])
+
+
 def _images(pipe: Pipeline, dataset, gallery_only: bool) -> tuple[list, str]:
     """The images to caption and what they are: the gallery, or the top-K candidates of its queries."""
     if gallery_only or not dataset.queries:
@@ -166,7 +171,8 @@ def caption(config: ConfigOpt = None, data: DataOpt = None, split: SplitOpt = No
                             executor=executor)
     table = _price_table(price_table)
     pipe = Pipeline(with_options(cfg, {"ray_address": ray_address, "num_gpus": num_gpus}))
-    images, scope = _images(pipe, load_dataset(data, split, queries, image_root), gallery_only)
+    images, scope = _images(pipe, _dataset({"data": data, "split": split, "queries": queries, "image_root": image_root}),
+                            gallery_only)
     cap = pipe.captioner
     price = _price(cap, table, price_table)
     plan = plan_captioning(cap, images, pipe.caption_store, price)
@@ -350,6 +356,7 @@ def _batch_job(config, cache_dir, captioner, prompt, option, base_url, api_key_e
     from ..pipeline import Pipeline
 
     check_range(poll_interval, "--poll-interval", low=0.001)
+    check_range(max_mb, "--max-mb", low=0.001)
     batch = BatchConfig(max_requests_per_file=max_requests, max_bytes_per_file=int(max_mb * 1e6),
                         poll_interval_s=poll_interval)
     flags = {k: data_flags.pop(k) for k in ("encoder", "top_k", "device")} if data_flags else {}
@@ -359,7 +366,7 @@ def _batch_job(config, cache_dir, captioner, prompt, option, base_url, api_key_e
         raise DataError(f"--captioner {cfg.captioner}: the Batch API takes the openai captioner (openai:<model>)")
     if need_store and not cfg.caption_db.exists():
         raise DataError(f"caption store not found: {cfg.caption_db} (no batch submitted there: pass --cache-dir)")
-    dataset = load_dataset(**data_flags) if data_flags else None
+    dataset = _dataset(data_flags) if data_flags else None
     pipe = Pipeline(cfg)
     return pipe, BatchJob(pipe.captioner, pipe.caption_store, batch), dataset
 
