@@ -62,7 +62,7 @@ def test_first_write_wins_and_keys_separate_prompt_and_captioner(tmp_path):
     assert store.get("k1", "cap", prompt_hash("other prompt")) is None
     assert store.get("k1", "other-captioner", ph) is None
     store.put("cap", prompt_hash("other prompt"), CaptionOutcome("k1", text="third"))
-    assert [c.caption for c in store.for_image("k1")] == ["first", "third"]
+    assert [c.caption for c in store.captions(image_key="k1")] == ["first", "third"]
     store.remember_prompt(ph, "p")
     n = store.export_jsonl(tmp_path / "export.jsonl")
     assert n == 2 and '"prompt": "p"' in (tmp_path / "export.jsonl").read_text()
@@ -232,7 +232,7 @@ def test_a_file_name_that_is_not_utf8_is_captioned_shown_and_exported(tmp_path, 
         report = run_captioner(Plain(), images, store)
         assert (report.captioned, report.failed) == (2, 0)
         odd = next(i for i in images if i.image_id.startswith("caf"))
-        assert len(store.for_image_id(odd.image_id)) == 1
+        assert len(store.captions(image_id=odd.image_id)) == 1
     code, out, _ = _run_main(["captions", "show", odd.image_id, "--store", str(db)], capsys)
     assert code == 0 and f"a caption of {odd.path.stat().st_size} bytes" in out
     code, out, _ = _run_main(["captions", "export", "-", "--store", str(db)], capsys)

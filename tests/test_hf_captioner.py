@@ -194,7 +194,7 @@ def test_chat_template_vlm_captions_in_batches_and_resumes(models, gallery, tmp_
         assert "cannot decode image" in report.failures[0][1] and report.failures[0][0] == "broken"
         captions = store.get_many([g.key for g in gallery[:5]], captioner.id, captioner.prompt_hash)
         assert len(captions) == 5 and all(text.strip() for text in captions.values())
-        row = store.for_image(gallery[0].key)[0]
+        row = store.captions(image_key=gallery[0].key)[0]
         assert row.completion_tokens == 6 and row.prompt_tokens > 4  # image tokens + the templated prompt
         # only the new tokens are the caption: no piece of the prompt leaks into it
         assert not any("Describe this aerial image" in text or "Assistant" in text for text in captions.values())
@@ -211,7 +211,7 @@ def test_llava_captions_with_its_chat_template(models, gallery, tmp_path):
     with CaptionStore(tmp_path / "captions.sqlite") as store:
         report = run_captioner(llava, gallery[:3], store)
         assert report.captioned == 3 and report.completion_tokens == 12
-        row = store.for_image(gallery[0].key)[0]
+        row = store.captions(image_key=gallery[0].key)[0]
         assert row.prompt_tokens > 16  # the image's 16 patch tokens + the templated prompt
 
 

@@ -96,7 +96,7 @@ def test_every_image_ends_captioned_or_failed_and_none_twice(tmp_path):
         sent = [r for r in server.stats.records if r.action == "ok" and r.status == 200]
         assert report.prompt_tokens == sum(r.prompt_tokens for r in sent) > 0
         assert report.completion_tokens == sum(r.completion_tokens for r in sent) > 0
-        row = store.for_image(images[0].key)[0]
+        row = store.captions(image_key=images[0].key)[0]
         assert row.prompt_tokens > 0 and row.completion_tokens > 0 and "centre" in row.caption
 
         # a rerun asks only for the failed images (the broken file never reaches the server)

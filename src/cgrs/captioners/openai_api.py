@@ -37,7 +37,7 @@ from ..io import redact
 from ..registry import Options, validate_options
 from .base import CAPTIONERS, Captioner, CaptionJob, CaptionOutcome
 from .prompts import PAPER_MAX_TOKENS, PAPER_PROMPT
-from .ratelimit import Clock, WindowLimiter
+from .ratelimit import REAL_CLOCK, WindowLimiter
 from .runner import CaptionAbort
 
 log = logging.getLogger(__name__)
@@ -151,7 +151,7 @@ class OpenAICaptioner(Captioner):
 
     is_async = True
     batch_size = 1
-    clock = Clock()  # of the rate limits (tests give a fake one)
+    clock = REAL_CLOCK  # of the rate limits (tests give a fake one)
 
     def __init__(self, config: OpenAIConfig, prompt: str | None = None) -> None:
         self.config = config

@@ -112,7 +112,7 @@ class _Body(BaseModel):
     usage: _Usage | None = None
     model: Text | None = None
     error: dict[str, Any] | str | None = None
-    message: Any = None                  # vLLM's error body: {"object": "error", "message": ...}
+    message: Any = None
 
 
 class _Response(BaseModel):
@@ -163,16 +163,13 @@ def parse_result_line(record: Any) -> tuple[str, CaptionOutcome]:
             return custom_id, CaptionOutcome(custom_id, error=f"empty caption (finish_reason={finish})", **tokens)
         return custom_id, CaptionOutcome(custom_id, text=text.strip(), extra={"finish_reason": finish, "model": body.model},
                                          **tokens)
-    if body is not None and body.error:
-        err = body.error if isinstance(body.error, dict) else {"message": body.error}
+    if body is not None and (body.error or body.message):  # an error body (vLLM's: {"object": "error", "message": ...})
+        err = body.error if isinstance(body.error, dict) else {"message": body.error or body.message}
         code = f" ({err['code']})" if err.get("code") else ""
         return custom_id, CaptionOutcome(custom_id, error=f"HTTP {status}: {str(err.get('message') or '')[:300]}{code}")
-    if body is not None and body.message:
-        return custom_id, CaptionOutcome(custom_id, error=f"HTTP {status}: {str(body.message)[:300]}")
-    if isinstance(error, dict):
-        return custom_id, CaptionOutcome(custom_id, error=f"{error.get('code') or 'error'}: {str(error.get('message') or '')[:300]}")
-    if error:
-        return custom_id, CaptionOutcome(custom_id, error=f"error: {str(error)[:300]}")
+    if error:  # a line without a response (batch_expired, batch_cancelled, ...)
+        err = error if isinstance(error, dict) else {"message": error}
+        return custom_id, CaptionOutcome(custom_id, error=f"{err.get('code') or 'error'}: {str(err.get('message') or '')[:300]}")
     return custom_id, CaptionOutcome(custom_id, error=f"no result (status {status})")
 
 

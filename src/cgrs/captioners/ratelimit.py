@@ -3,8 +3,8 @@
 A provider's limits (e.g. OpenAI's RPM and TPM) are cheaper to respect than to discover through
 429s. ``WindowLimiter`` admits a request only when the amounts admitted in the last ``window_s``
 seconds plus this one stay within ``limit``; a token reservation made before a request (an
-estimate) can be corrected to the real usage once the response arrives. Time comes from a ``Clock``
-(real by default), so tests run the limits on a clock that advances without waiting.
+estimate) can be corrected to the real usage once the response arrives. Time comes from a clock
+(``REAL_CLOCK`` by default), so tests run the limits on a clock that advances without waiting.
 """
 
 from __future__ import annotations
@@ -13,15 +13,11 @@ import asyncio
 import time
 from collections import deque
 from dataclasses import dataclass
-from typing import Any, Awaitable, Callable
+from types import SimpleNamespace
+from typing import Callable
 
-
-@dataclass(frozen=True)
-class Clock:
-    """Where the limiters read the time and wait: the real monotonic clock and ``asyncio.sleep``."""
-
-    monotonic: Callable[[], float] = time.monotonic
-    sleep: Callable[[float], Awaitable[Any]] = asyncio.sleep
+# where the limiters read the time and wait; tests pass one whose time advances without waiting
+REAL_CLOCK = SimpleNamespace(monotonic=time.monotonic, sleep=asyncio.sleep)
 
 
 @dataclass
@@ -40,7 +36,7 @@ class WindowLimiter:
     Bound to the event loop it is first used in; create one per loop.
     """
 
-    def __init__(self, limit: float, window_s: float = 60.0, clock: Clock = Clock()) -> None:
+    def __init__(self, limit: float, window_s: float = 60.0, clock: SimpleNamespace = REAL_CLOCK) -> None:
         if limit <= 0:
             raise ValueError(f"rate limit must be positive, got {limit}")
         if window_s <= 0:

@@ -64,10 +64,7 @@ def failure_kind(reason: str) -> str:
     return _ATTEMPTS.sub("", reason or "unknown error").strip()
 
 
-RETRY_LIVE = "rerun the same command to retry them"
-
-
-def failure_summary(report, top: int = 3, retry: str = RETRY_LIVE) -> str | None:
+def failure_summary(report, top: int = 3, retry: str = "rerun the same command to retry them") -> str | None:
     """One line saying how many images a run (``CaptionRunReport`` or a batch report) left failed,
     why (the commonest reasons) and how to retry them (``retry``), or None if none failed."""
     if not report.failed:

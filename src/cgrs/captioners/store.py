@@ -263,61 +263,37 @@ class CaptionStore:
         have = self.get_many(keys, captioner_id, prompt_hash)
         return [k for k in keys if k not in have]
 
-    def failures(self, captioner_id: str | None = None) -> list[dict]:
-        query = "SELECT image_key, captioner_id, prompt_hash, reason, image_id, attempts, updated_at FROM failures"
-        args: tuple = ()
-        if captioner_id:
-            query += " WHERE captioner_id=?"
-            args = (captioner_id,)
+    def _rows(self, select: str, order: str = "", **where: str | None) -> list[tuple]:
+        """The rows of ``select`` whose columns equal each given (not None) value of ``where``."""
+        given = {column: value for column, value in where.items() if value is not None}
+        query = select + "".join(f" {'AND' if n else 'WHERE'} {column}=?" for n, column in enumerate(given))
         with self._locked():
-            rows = self._db.execute(query, args).fetchall()
+            return self._db.execute(query + (f" ORDER BY {order}" if order else ""), tuple(given.values())).fetchall()
+
+    def failures(self, captioner_id: str | None = None, image_key: str | None = None,
+                 image_id: str | None = None) -> list[dict]:
+        """Recorded failures: all, or of one captioner, image content hash or gallery image id."""
         names = ["image_key", "captioner_id", "prompt_hash", "reason", "image_id", "attempts", "updated_at"]
+        rows = self._rows(f"SELECT {', '.join(names)} FROM failures", captioner_id=captioner_id, image_key=image_key,
+                          image_id=image_id and clean_text(image_id))
         return [dict(zip(names, row)) for row in rows]
 
     def count(self, captioner_id: str | None = None, prompt_hash: str | None = None) -> int:
-        return self.usage(captioner_id, prompt_hash)["captions"]
+        return self._rows("SELECT COUNT(*) FROM captions", captioner_id=captioner_id, prompt_hash=prompt_hash)[0][0]
 
-    def _captions_where(self, column: str, value: str) -> list[StoredCaption]:
-        with self._locked():
-            rows = self._db.execute(f"SELECT * FROM captions WHERE {column}=? ORDER BY created_at", (value,)).fetchall()
+    def captions(self, image_key: str | None = None, image_id: str | None = None) -> list[StoredCaption]:
+        """Stored captions, oldest first (any captioner, any prompt): all, or of one image content hash
+        or gallery image id."""
+        rows = self._rows("SELECT * FROM captions", "created_at", image_key=image_key, image_id=image_id and clean_text(image_id))
         return [StoredCaption(*row) for row in rows]
 
-    def for_image(self, image_key: str) -> list[StoredCaption]:
-        """Captions of one image content hash (any captioner, any prompt)."""
-        return self._captions_where("image_key", image_key)
-
     def iter_all(self) -> Iterator[StoredCaption]:
-        with self._locked():
-            rows = self._db.execute("SELECT * FROM captions ORDER BY created_at").fetchall()
-        return iter([StoredCaption(*row) for row in rows])
+        return iter(self.captions())
 
     def prompt_text(self, prompt_hash: str) -> str | None:
         with self._locked():
             row = self._db.execute("SELECT prompt FROM prompts WHERE prompt_hash=?", (prompt_hash,)).fetchone()
         return row[0] if row else None
-
-    def for_image_id(self, image_id: str) -> list[StoredCaption]:
-        """Captions recorded under a gallery image id (any captioner, any prompt)."""
-        return self._captions_where("image_id", clean_text(image_id))
-
-    def failures_for(self, image_key: str | None = None, image_id: str | None = None) -> list[dict]:
-        """Recorded failures of one image, by content hash or by image id."""
-        image_id = None if image_id is None else clean_text(image_id)
-        return [f for f in self.failures()
-                if (image_key is not None and f["image_key"] == image_key) or (image_id is not None and f["image_id"] == image_id)]
-
-    def usage(self, captioner_id: str | None = None, prompt_hash: str | None = None) -> dict[str, int]:
-        """Captions and token sums in the store (all runs), optionally for one captioner and prompt."""
-        query, args = "SELECT COUNT(*), COALESCE(SUM(prompt_tokens), 0), COALESCE(SUM(completion_tokens), 0) FROM captions WHERE 1=1", []
-        if captioner_id:
-            query += " AND captioner_id=?"
-            args.append(captioner_id)
-        if prompt_hash:
-            query += " AND prompt_hash=?"
-            args.append(prompt_hash)
-        with self._locked():
-            n, prompt_tokens, completion_tokens = self._db.execute(query, args).fetchone()
-        return {"captions": n, "prompt_tokens": prompt_tokens, "completion_tokens": completion_tokens}
 
     def captioners(self) -> list[dict]:
         """One row per (captioner id, prompt hash) in the store: counts and token sums."""

@@ -202,10 +202,10 @@ def show(image: Annotated[str, typer.Argument(help="an image file (looked up by 
     with CaptionStore(_store_path(config, cache_dir, store)) as db:
         if path.is_file():
             key = content_hash(path)
-            rows, failures = db.for_image(key), db.failures_for(image_key=key)
+            rows, failures = db.captions(image_key=key), db.failures(image_key=key)
         else:  # an id as given, else the file name without its suffix (ids of a folder have none)
             for image_id in dict.fromkeys([image, str(path.with_suffix("")) if path.suffix else image]):
-                rows, failures = db.for_image_id(image_id), db.failures_for(image_id=image_id)
+                rows, failures = db.captions(image_id=image_id), db.failures(image_id=image_id)
                 if rows or failures:
                     break
         if captioner:
