@@ -16,25 +16,13 @@ from pathlib import Path
 from urllib.parse import urlparse
 
 from .errors import ModelLoadError
+from .io import file_sha256
+
+file_digest = file_sha256  # TODO(lead): lite.py still imports this name
 
 WEIGHT_SUFFIXES = (".safetensors", ".bin", ".pt", ".pth", ".ckpt", ".gguf", ".npy", ".onnx")
 CONFIG_FILES = ("config.json", "generation_config.json", "preprocessor_config.json", "processor_config.json",
                 "tokenizer.json", "tokenizer_config.json", "vocab.txt", "special_tokens_map.json")
-_CHUNK = 1 << 20
-
-
-def file_digest(path: str | Path) -> str:
-    """sha256 (hex) of a file's bytes, read in 1 MiB chunks.
-
-    Example:
-        >>> len(file_digest(__file__))
-        64
-    """
-    digest = hashlib.sha256()
-    with open(path, "rb") as handle:
-        for chunk in iter(lambda: handle.read(_CHUNK), b""):
-            digest.update(chunk)
-    return digest.hexdigest()
 
 
 def folder_digest(folder: str | Path) -> str:
@@ -55,7 +43,7 @@ def folder_digest(folder: str | Path) -> str:
     for path in sorted(p for p in folder.rglob("*") if p.is_file()):
         name = path.relative_to(folder).as_posix()
         if path.suffix in WEIGHT_SUFFIXES or path.name in CONFIG_FILES:
-            digest.update(f"{name}\0{file_digest(path)}\n".encode())
+            digest.update(f"{name}\0{file_sha256(path)}\n".encode())
     return digest.hexdigest()
 
 
@@ -96,7 +84,7 @@ def weights_fingerprint(source: str | Path, revision: str | None = None, loaded=
     """
     path = Path(source).expanduser()
     if path.is_file():
-        return file_digest(path)[:length]
+        return file_sha256(path)[:length]
     if path.is_dir():
         return folder_digest(path)[:length]
     return hub_revision(str(source), revision, loaded) or f"unresolved-{revision or 'main'}"

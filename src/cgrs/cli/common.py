@@ -18,7 +18,8 @@ from rich.console import Console
 from rich.table import Table
 from rich.text import Text
 
-from ..errors import DataError, check_text
+from ..errors import DataError
+from ..io import check_text
 from ..progress import WIDE, console, progress_bars, stage_progress  # noqa: F401  (the commands take them from here)
 
 # User and model text is data: no console reads markup. Piped or redirected output keeps its full width.

@@ -24,7 +24,7 @@ import numpy as np
 from PIL import Image, UnidentifiedImageError
 
 from ..errors import ImageLoadError
-from ..fingerprint import file_digest
+from ..io import file_sha256
 
 MAX_PIXELS_ENV = "CGRS_MAX_IMAGE_PIXELS"
 
@@ -37,7 +37,7 @@ def path_text(path: str | Path) -> str:
 def content_hash(path: Path) -> str:
     """SHA-256 of the file bytes: the same image under another name is the same key."""
     try:
-        return file_digest(path)
+        return file_sha256(path)
     except FileNotFoundError as exc:
         raise ImageLoadError(f"image file not found: {path_text(path)}") from exc
     except OSError as exc:

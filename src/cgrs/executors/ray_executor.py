@@ -370,11 +370,11 @@ class RayExecutor(Executor):
                 outcome = CaptionOutcome(key, text=str(text) if ok else None, error=None if ok else str(error) or "unknown error",
                                          prompt_tokens=None if pt < 0 else int(pt),
                                          completion_tokens=None if ct < 0 else int(ct))
-                if store.put(captioner.id, captioner.prompt_hash, outcome, image_id.get(key)):
-                    report.captioned += 1
-                elif not outcome.ok:
+                written, failed = store.put_many(captioner.id, captioner.prompt_hash, [(outcome, image_id.get(key))])
+                report.captioned += written
+                for failure, stored_id in failed:   # the reason as stored (redacted; a caption that is not text)
                     report.failed += 1
-                    report.failures.append((image_id.get(key, key), outcome.error or "unknown error"))
+                    report.failures.append((stored_id or key, failure.error or "unknown error"))
                 report.prompt_tokens += outcome.prompt_tokens or 0
                 report.completion_tokens += outcome.completion_tokens or 0
                 if progress:

@@ -21,8 +21,9 @@ from pydantic import ValidationError
 from ..data.dataset import Dataset, GalleryImage
 from ..data.filters import Where
 from ..data.images import path_text
-from ..errors import DataError, check_text
+from ..errors import DataError
 from ..fusion import Ranked
+from ..io import check_text
 from .config import PipelineConfig
 from .core import GalleryIndex, Pipeline, SearchResult
 
