@@ -1,7 +1,7 @@
 """Rerank cost per query, excluding the query's own encoding (target: under 1 ms).
 
 What is timed is the rerank step of the ranking core: for each query, the caption-score lookup over its top 20
-(``Pipeline.semantic_scores``) and the fusion + re-sort (``cgrs.pipeline.ranking.rank_candidates``)
+(``Pipeline.semantic_scores``) and the fusion + re-sort (``cgrs.fusion.rank_candidates``)
 candidates (cached caption embeddings, cosine with the query's sentence embedding; max over lines
 with ``caption_pooling = max``), the fusion ``a * s_coarse + (1 - a) * s_sem`` and the re-sort. The
 stage-1 candidates come from a real exact search over a random 51,355 x 256 gallery; caption
@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from cgrs.pipeline.ranking import rank_candidates  # noqa: E402
+from cgrs.fusion import rank_candidates  # noqa: E402
 
 from _search_common import load_average, random_gallery, software, table, timeit  # noqa: E402
 from cgrs.data.dataset import GalleryImage  # noqa: E402

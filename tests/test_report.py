@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from cgrs.pipeline.ranking import Hit
+from cgrs.fusion import Hit
 from PIL import Image
 
 import cgrs

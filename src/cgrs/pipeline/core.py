@@ -93,7 +93,7 @@ class Pipeline:
     """The models and stores of one configuration, and the ranking core over them.
 
     Models load on first use (``cgrs index`` never loads a captioner). ``candidates`` runs stage 1
-    and scores captions, ``rank`` fuses and re-sorts (``cgrs.pipeline.ranking``), ``search`` returns
+    and scores captions, ``rank`` fuses and re-sorts (``cgrs.fusion``), ``search`` returns
     the hits; ``Retriever`` wraps all of it for everyday use.
 
     Args:

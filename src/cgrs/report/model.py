@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from ..pipeline.ranking import Hit
+from ..fusion import Hit
 
 if TYPE_CHECKING:
     from ..pipeline.evaluate import EvalReport
