@@ -21,10 +21,9 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from cgrs.fusion import rank_candidates  # noqa: E402
-
 from _search_common import load_average, random_gallery, software, table, timeit  # noqa: E402
 from cgrs.data.dataset import GalleryImage  # noqa: E402
+from cgrs.fusion import rank_candidates  # noqa: E402
 from cgrs.index import ExactIndex  # noqa: E402
 from cgrs.pipeline import Pipeline, PipelineConfig  # noqa: E402
 from cgrs.pipeline.core import GalleryIndex  # noqa: E402

@@ -8,10 +8,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from cgrs.fusion import Hit
 from PIL import Image
 
 import cgrs
+from cgrs.fusion import Hit
 from cgrs.metrics import RecallResult
 from cgrs.pipeline.evaluate import EvalReport, SweepResult
 from cgrs.report import QueryExample, RankedImage, ReportData, plots, write_report
