@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import inspect
 import types
 import typing
 from collections.abc import Mapping
@@ -233,11 +234,11 @@ class Registry(Generic[T]):
         Args:
             spec: ``name`` or ``name:argument``.
             options: keyword options for the factory (text values convert to the declared types).
-            source: where the values came from, for the message ("config file cgrs.toml", "--set").
+            source: where the values came from, for the message ("config file cgrs.toml", "flags").
             context: pipeline-wide values (``device``, ``prompt``, ``cache_dir``) given to the backends whose
                 options declare them, unless the options set them.
         Returns:
-            the validated options that were given (context included), typed: what ``create`` passes on.
+            the options that were given (context included), typed.
         Raises:
             UnknownBackendError for an unknown name, DataError (one line) for a bad argument or option.
         Example:
@@ -245,6 +246,11 @@ class Registry(Generic[T]):
             >>> ENCODERS.validate("lite", {"device": "cpu"})
             {'device': 'cpu'}
         """
+        checked = self._check(spec, options, source, context)[2]
+        return checked if isinstance(checked, dict) else checked.model_dump(exclude_unset=True)
+
+    def _check(self, spec: str, options: Mapping[str, Any] | None, source: str | None,
+               context: Mapping[str, Any] | None) -> tuple[Backend, str | None, BaseModel | dict[str, Any]]:
         backend = self.backend(spec, source)
         _, arg = self.split(spec)
         owner = f"{self.role} {backend.name!r}"
@@ -255,14 +261,15 @@ class Registry(Generic[T]):
             raise DataError(f"{owner} needs a {backend.argument}: {backend.name}:<{backend.argument}>{suffix}")
         values = dict(options or {})
         if backend.options is None:
-            return values
+            return backend, arg, values
         declared = backend.options.model_fields
         values.update({k: v for k, v in (context or {}).items() if k in declared and k not in values and v is not None})
-        return validate_options(backend.options, values, owner, source).model_dump(exclude_unset=True)
+        return backend, arg, validate_options(backend.options, values, owner, source)
 
     def create(self, spec: str, source: str | None = None, *, context: Mapping[str, Any] | None = None,
                objects: Mapping[str, Any] | None = None, **options: Any) -> T:
-        """Validate (see ``validate``), then build the backend that ``spec`` names.
+        """Validate (see ``validate``), then build the backend that ``spec`` names: a factory with an ``options``
+        parameter gets the validated model itself, a class its fields as keywords (declared once, checked once).
 
         ``objects``: components already built that the factory takes as keywords besides its options (the
         pipeline's stage-1 encoder for ``retrieval``, see ``cgrs.factory.build_captioner``); passed as they
@@ -273,10 +280,13 @@ class Registry(Generic[T]):
             >>> INDEXES.create("faiss-ivf", nprobe="8").nprobe
             8
         """
-        backend = self.backend(spec, source)
-        _, arg = self.split(spec)
-        kwargs = {**self.validate(spec, options, source, context), **(objects or {})}
-        return backend.factory(arg, **kwargs) if arg is not None else backend.factory(**kwargs)
+        backend, arg, checked = self._check(spec, options, source, context)
+        if isinstance(checked, BaseModel):
+            if "options" in inspect.signature(backend.factory).parameters:  # a factory taking the model itself
+                return backend.factory(arg, options=checked, **(objects or {}))
+            checked = checked.model_dump(exclude_unset=True)   # a class's keyword constructor
+        checked.update(objects or {})
+        return backend.factory(arg, **checked) if arg is not None else backend.factory(**checked)
 
 
 def parse_key_values(pairs: list[str] | tuple[str, ...] | None, flag: str = "--captioner-option") -> dict[str, str]:

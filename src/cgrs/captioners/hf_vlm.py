@@ -27,7 +27,7 @@ from pydantic import Field
 from ..data.images import load_image
 from ..errors import DataError, ImageLoadError, ModelLoadError
 from ..fingerprint import hub_revision, weights_fingerprint
-from ..registry import Options, validate_options
+from ..registry import Options
 from .base import CAPTIONERS, Captioner, CaptionJob, CaptionOutcome
 from .prompts import PAPER_MAX_TOKENS, PAPER_PROMPT
 from .runner import CaptionAbort
@@ -38,10 +38,12 @@ CLASSIC_MODEL_TYPES = {"blip", "blip-2", "git"}
 NESTED_IMAGE_MODEL_TYPES = {"idefics", "idefics2", "idefics3", "smolvlm", "mllama"}  # images per sample as lists
 
 
-class TransformersConfig(Options):
-    """Options of the ``transformers`` captioner (``model`` comes from the spec)."""
+class TransformersOptions(Options):
+    """Options of the ``transformers`` captioner (``model`` comes from the spec; ``prompt``: the caption
+    instruction, default the paper's)."""
 
-    model: str = Field(..., min_length=1)   # transformers:<hub id or local folder>
+    model: str | None = Field(None, min_length=1)   # transformers:<hub id or local folder>
+    prompt: str | None = None
     revision: str | None = None
     device: str | None = None            # None: cuda when available, else cpu
     dtype: Literal["auto", "float32", "float16", "bfloat16"] = "auto"  # auto: bf16/fp16 on GPU, fp32 on CPU
@@ -59,13 +61,6 @@ class TransformersConfig(Options):
     chat_template: str | None = None     # a Jinja template (or a file) for a processor without one
     trust_remote_code: bool = False
     attn_implementation: str | None = None
-
-
-class TransformersOptions(TransformersConfig):
-    """Everything ``transformers:<model>`` accepts: the config (``model`` from the spec) plus the prompt."""
-
-    model: str | None = None
-    prompt: str | None = None
 
 
 def _fmt(value: Any) -> str:
@@ -103,7 +98,8 @@ class TransformersCaptioner(Captioner):
 
     is_async = False
 
-    def __init__(self, config: TransformersConfig, prompt: str | None = None) -> None:
+    def __init__(self, config: TransformersOptions) -> None:
+        prompt = config.prompt
         self.config = config
         self.batch_size = config.batch_size
         self.model_type, self._commit = _model_type(config.model, config.revision, config.trust_remote_code)
@@ -305,8 +301,6 @@ class TransformersCaptioner(Captioner):
 
 @CAPTIONERS.register("transformers", "local VLM via transformers (Qwen2-VL, SmolVLM, LLaVA, BLIP, GIT): transformers:<hub id or folder>",
                      options=TransformersOptions, argument="hub id or local folder", required=True)
-def transformers_captioner(model: str | None = None, prompt: str | None = None, **options: Any) -> TransformersCaptioner:
+def transformers_captioner(model: str, options: TransformersOptions) -> TransformersCaptioner:
     """A local VLM captioner (``TransformersOptions``); the model loads on the first batch."""
-    if model:
-        options["model"] = model
-    return TransformersCaptioner(validate_options(TransformersConfig, options, "captioner 'transformers'"), prompt)
+    return TransformersCaptioner(options.model_copy(update={"model": model}))

@@ -34,7 +34,7 @@ from pydantic import Field, field_validator
 from ..data.images import load_image
 from ..errors import ImageLoadError
 from ..io import redact
-from ..registry import Options, validate_options
+from ..registry import Options
 from .base import CAPTIONERS, Captioner, CaptionJob, CaptionOutcome
 from .prompts import PAPER_MAX_TOKENS, PAPER_PROMPT
 from .ratelimit import REAL_CLOCK, WindowLimiter
@@ -43,8 +43,9 @@ from .runner import CaptionAbort
 log = logging.getLogger(__name__)
 
 
-class OpenAIConfig(Options):
-    """Options of the ``openai`` captioner (``model`` comes from the spec ``openai:<model>``)."""
+class OpenAIOptions(Options):
+    """Options of the ``openai`` captioner (``model`` comes from the spec ``openai:<model>``; ``prompt``:
+    the caption instruction, default the paper's)."""
 
     model: str = Field("gpt-4o", min_length=1)
     base_url: str | None = None          # None: api.openai.com (or $OPENAI_BASE_URL)
@@ -68,6 +69,7 @@ class OpenAIConfig(Options):
     max_retry_after: float = Field(300.0, ge=0)  # a longer Retry-After fails the image instead of waiting
     max_connect_failures: int = Field(5, ge=1)  # attempts in a row that cannot connect, none answered yet: stop
     tag: str | None = None               # free text added to the id (e.g. to tell two servers apart)
+    prompt: str | None = None
 
     @field_validator("api_key_env")
     @classmethod
@@ -75,13 +77,6 @@ class OpenAIConfig(Options):
         if "://" in value or len(value) > 64 or value.startswith("sk-"):
             raise ValueError("api_key_env is the NAME of an environment variable, not a key")
         return value
-
-
-class OpenAIOptions(OpenAIConfig):
-    """Everything ``openai:<model>`` accepts: the config plus the prompt and a ``device`` it ignores."""
-
-    prompt: str | None = None
-    device: str | None = None
 
 
 def image_data_url(path: Path, longest_side: int = 768, quality: int = 90) -> tuple[str, tuple[int, int]]:
@@ -153,9 +148,9 @@ class OpenAICaptioner(Captioner):
     batch_size = 1
     clock = REAL_CLOCK  # of the rate limits (tests give a fake one)
 
-    def __init__(self, config: OpenAIConfig, prompt: str | None = None) -> None:
+    def __init__(self, config: OpenAIOptions) -> None:
         self.config = config
-        self.prompt = prompt or PAPER_PROMPT
+        self.prompt = config.prompt or PAPER_PROMPT
         self.concurrency = config.concurrency
         self.id = self._make_id()
         self.usage = UsageTotals()
@@ -416,9 +411,6 @@ def _fmt(value: Any) -> str:
 
 @CAPTIONERS.register("openai", "OpenAI-compatible chat completions (GPT-4o, vLLM, Ollama, ...): openai:<model>",
                      options=OpenAIOptions, argument="model")
-def openai_captioner(model: str | None = None, prompt: str | None = None, device: str | None = None,
-                     **options: Any) -> OpenAICaptioner:
-    """``device`` is accepted and ignored (the server owns the hardware), so pipelines can pass it to any captioner."""
-    if model:
-        options["model"] = model
-    return OpenAICaptioner(validate_options(OpenAIConfig, options, "captioner 'openai'"), prompt)
+def openai_captioner(model: str | None, options: OpenAIOptions) -> OpenAICaptioner:
+    """The ``openai`` captioner of ``openai:<model>`` (``OpenAIOptions``)."""
+    return OpenAICaptioner(options.model_copy(update={"model": model}) if model else options)

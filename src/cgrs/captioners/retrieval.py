@@ -348,16 +348,14 @@ class RetrievalOptions(RetrievalSettings):
 
     device: str | None = None
     exclude: list[str] | None = None
-    prompt: str | None = None   # accepted and unused: caption transfer takes no instruction
 
 
 @CAPTIONERS.register("retrieval", "embedded default: caption transfer from the shipped train split "
                                   "(nearest neighbours + consensus; not a VLM); retrieval:<reference folder>",
                      options=RetrievalOptions, argument="reference folder")
-def retrieval_captioner(reference: str | None = None, device: str | None = None, exclude: Sequence[str] | None = None,
-                        prompt: str | None = None, stage1_encoder=None, **settings) -> RetrievalCaptioner:
-    """Caption transfer from a reference set (nearest neighbours + consensus); not a VLM. ``exclude``:
-    content hashes of reference images never used (a held-out fold). ``stage1_encoder`` is not an option:
-    the factory hands over the pipeline's ``lite`` encoder (``cgrs.factory.build_captioner``)."""
-    return RetrievalCaptioner(reference or None, RetrievalSettings(**settings) if settings else None, device=device,
-                              exclude=exclude, stage1_encoder=stage1_encoder)
+def retrieval_captioner(reference: str | None, options: RetrievalOptions, stage1_encoder=None) -> RetrievalCaptioner:
+    """Caption transfer from a reference set (nearest neighbours + consensus); not a VLM. ``stage1_encoder``
+    is not an option: the factory hands over the pipeline's ``lite`` encoder (``cgrs.factory.build_captioner``)."""
+    given = options.model_dump(exclude_unset=True, include=set(RetrievalSettings.model_fields))
+    return RetrievalCaptioner(reference or None, RetrievalSettings(**given) if given else None, device=options.device,
+                              exclude=options.exclude, stage1_encoder=stage1_encoder)
