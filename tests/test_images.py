@@ -161,7 +161,7 @@ def test_the_16_bit_twin_of_a_demo_image_ranks_where_its_8_bit_twin_ranks(tmp_pa
         image.save(folder / "twin.png")
         assert Image.open(folder / "twin.png").mode == ("L" if depth == "8" else "I;16")
         result = run_cli(["search", "many green trees in a dense forest", "--data", str(folder),
-                          "--cache-dir", str(tmp_path / "cache"), "--json", "-n", "7"])
+                          "--cache-dir", str(tmp_path / "cache"), "--json", "-k", "7"])
         assert result.code == 0, result.output
         answers[depth] = {hit["image_id"]: hit for hit in json.loads(result.stdout)["hits"]}
     eight, sixteen = answers["8"]["twin"], answers["16"]["twin"]

@@ -168,13 +168,14 @@ def test_corrupt_image_stops_indexing_with_its_name_and_keeps_finished_batches(t
 
 
 def test_cli_search_prints_one_line_per_hit_and_json(small_gallery, tmp_path):
-    """`cgrs search`: a table row per hit (first caption line, cut to the terminal) and the whole hits as JSON."""
+    """`cgrs search`: a table row per hit (the caption's whole first line when the output is not a terminal) and
+    the whole hits as JSON."""
     args = ["search", "many buildings and green trees in a residential area", "--data", str(small_gallery),
-            "--cache-dir", str(tmp_path), "-n", "3"]
+            "--cache-dir", str(tmp_path), "-k", "3"]
     result = CliRunner().invoke(app, args, env={"COLUMNS": "80"})
     assert result.exit_code == 0, result.output
     rows = [line for line in result.output.splitlines() if line.startswith("│")]
-    assert len(rows) == 3 and all(len(line) <= 80 for line in rows)
+    assert len(rows) == 3
     assert [row.split("│")[1].strip() for row in rows] == ["1", "2", "3"]
     as_json = CliRunner().invoke(app, args + ["--json"])
     assert as_json.exit_code == 0, as_json.output
@@ -182,4 +183,4 @@ def test_cli_search_prints_one_line_per_hit_and_json(small_gallery, tmp_path):
     hits = payload["hits"]
     assert len(hits) == 3 and [h["final_rank"] for h in hits] == [1, 2, 3]
     first_line = hits[0]["caption"].split("\n")[0]
-    assert first_line[:6] in result.output
+    assert first_line in result.output

@@ -39,12 +39,10 @@ def _roles(cfg: PipelineConfig) -> list[tuple[Registry, str, str, dict[str, Any]
     """(registry, config field, spec, options) for every configured role."""
     from .captioners import CAPTIONERS
     from .encoders import ENCODERS, RESCORERS
-    from .executors import EXECUTORS
     from .index import INDEXES
     from .text import TEXT_ENCODERS
 
-    roles = [(ENCODERS, "encoder", cfg.encoder, cfg.encoder_options),
-             (EXECUTORS, "executor", cfg.executor, cfg.executor_options)]
+    roles = [(ENCODERS, "encoder", cfg.encoder, cfg.encoder_options)]
     if cfg.rescorer:
         roles.append((RESCORERS, "rescorer", cfg.rescorer, cfg.rescorer_options))
     return roles + [(INDEXES, "index", cfg.index, cfg.index_options),
@@ -63,7 +61,8 @@ def _context(cfg: PipelineConfig, field: str, build: bool) -> dict[str, Any]:
 
 
 def validate_config(cfg: PipelineConfig, source: str | None = None) -> None:
-    """Check every backend spec of ``cfg`` (the executor too) and its options; loads no model, reads no image.
+    """Check every backend spec of ``cfg`` and its options; loads no model, reads no image. (The executor is
+    checked by ``cgrs.executors.validate_executor``: the executors import this module, not the reverse.)
 
     Args:
         cfg: the pipeline configuration.

@@ -30,6 +30,8 @@ def serve(flags: dict, data: dict,
 
         from ..server import ServiceLimits, create_app
     except ImportError as exc:
+        if (exc.name or "").split(".")[0] not in ("uvicorn", "fastapi", "starlette", "swagger_ui"):
+            raise
         raise DataError(f"cgrs serve needs the server extra ({exc.name} is missing): pip install 'cgrs[server]'") from None
 
     check_range(port, "--port", low=1, high=65535)

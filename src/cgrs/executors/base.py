@@ -41,6 +41,11 @@ class Executor(ABC):
 EXECUTORS: Registry[Executor] = Registry("executor")
 
 
+def validate_executor(config: PipelineConfig, source: str | None = None) -> None:
+    """Check ``executor`` and ``executor_options`` of a config (nothing starts); one DataError line otherwise."""
+    EXECUTORS.validate(config.executor, config.executor_options, source)
+
+
 def build_executor(config: PipelineConfig) -> Executor:
     """The executor a config names (``executor``, ``executor_options``), validated first."""
     return EXECUTORS.create(config.executor, **config.executor_options)

@@ -137,6 +137,7 @@ class PipelineConfig(BaseModel):
 
 
 def _checked(cls: type[PipelineConfig], values: dict[str, Any], source: str) -> PipelineConfig:
+    from ..executors import validate_executor
     from ..factory import validate_config
 
     try:
@@ -145,6 +146,7 @@ def _checked(cls: type[PipelineConfig], values: dict[str, Any], source: str) -> 
         problems = "; ".join(f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in exc.errors())
         raise DataError(f"{source}: {problems}") from None
     validate_config(config, source)
+    validate_executor(config, source)
     return config
 
 

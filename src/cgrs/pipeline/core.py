@@ -22,6 +22,7 @@ from ..data.loader import load_images
 from ..data.metadata import METADATA_FILE, GalleryMeta, ImageMeta, MetadataStore
 from ..encoders import DualEncoder, Rescorer
 from ..errors import DataError
+from ..executors import validate_executor
 from ..factory import (
     build_captioner,
     build_encoder,
@@ -109,6 +110,7 @@ class Pipeline:
     def __init__(self, config: PipelineConfig | None = None, share: Pipeline | None = None) -> None:
         self.config = config or PipelineConfig()
         validate_config(self.config)  # every backend and option checked before any model loads or image is read
+        validate_executor(self.config)
         self._caption_vectors: dict[str, np.ndarray] = {}
         self._other_stores: dict[str, EmbeddingStore] = {}
         if share is not None:  # a variant of ``share`` (another captioner setting): its models and stores
