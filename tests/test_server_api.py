@@ -4,12 +4,15 @@ caption scores, and a deterministic test captioner over 24 real demo images."""
 
 from __future__ import annotations
 
+import contextlib
 import io
+import json
 import re
 import socket
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -77,6 +80,13 @@ def client(app):
 @pytest.fixture(scope="module")
 def live(app):
     """The same app behind a real uvicorn server on a loopback port: (host, port)."""
+    with serving(app) as address:
+        yield address
+
+
+@contextlib.contextmanager
+def serving(app):
+    """``app`` behind a real uvicorn server on a loopback port: (host, port)."""
     import uvicorn
 
     sock = socket.socket()
@@ -108,12 +118,14 @@ def raw_get(host: str, port: int, target: str) -> tuple[int, bytes]:
 
 # -- search ----------------------------------------------------------------------------------------
 def test_health_names_models_and_bounds(client, pipe_and_gallery):
+    pipe, _ = pipe_and_gallery
     body = client.get("/api/health").json()
     assert body["status"] == "ok"
     assert body["images"] == 24
     assert body["captioner"] == "server-test-classname"
-    assert body["top_k"] == 20 and body["max_k"] == 24  # bounded by the gallery too
-    assert body["alpha"] == 0.3 and body["normalization"] == "none"
+    assert body["k"] == body["top_k"] == 20 and body["max_k"] == 24  # bounded by the gallery too
+    assert body["alpha"] == 0.3 and body["normalization"] == pipe.fusion_settings().normalization
+    assert "not calibrated" in body["alpha_source"] and body["alpha_note"].startswith("alpha 0.3 (")
 
 
 def test_search_shape_and_agreement_with_the_pipeline(client, pipe_and_gallery):
@@ -126,7 +138,7 @@ def test_search_shape_and_agreement_with_the_pipeline(client, pipe_and_gallery):
     hits = body["hits"]
     assert len(hits) == 12
     assert set(hits[0]) >= {"image_id", "coarse_score", "caption_score", "final_score", "coarse_rank",
-                            "final_rank", "caption"}
+                            "final_rank", "caption", "image_url", "file_name"}
     assert [h["final_rank"] for h in hits] == list(range(1, 13))
     assert sorted(h["coarse_rank"] for h in hits) == list(range(1, 13))
     finals = [h["final_score"] for h in hits]
@@ -317,20 +329,33 @@ def test_page_and_openapi(client):
     assert "SearchResponse" in spec["components"]["schemas"]
 
 
-def test_a_failing_model_gives_500_with_its_message_and_does_not_wedge(client, pipe_and_gallery, monkeypatch):
-    from cgrs.errors import ModelLoadError
+SECRET_ERROR = "captioner at http://user:PASS@127.0.0.1:9/v1 answered 401 (Authorization: Bearer sk-test-SECRETKEY)"
+
+
+@pytest.mark.parametrize("error", ["ModelLoadError", "RuntimeError"])
+def test_a_failure_answers_a_generic_500_logs_the_details_and_does_not_wedge(app, pipe_and_gallery, monkeypatch,
+                                                                             caplog, error):
+    """Issue 18.10: the client never sees what failed (a URL with userinfo, a key); the server log does."""
+    from fastapi.testclient import TestClient
+
+    from cgrs import errors
 
     pipe, _ = pipe_and_gallery
     real = pipe.encode_queries
-    monkeypatch.setattr(pipe, "encode_queries", lambda texts: (_ for _ in ()).throw(ModelLoadError("encoder went away")))
-    r = client.get("/api/search", params={"q": "a failing query"})
-    assert r.status_code == 500 and r.json()["message"] == "encoder went away"
-    monkeypatch.setattr(pipe, "encode_queries", real)
-    r = client.get("/api/search", params={"q": "a failing query"})
-    assert r.status_code == 200 and len(r.json()["hits"]) == 20
+    exc = getattr(errors, error, None) or RuntimeError
+    monkeypatch.setattr(pipe, "encode_queries", lambda texts: (_ for _ in ()).throw(exc(SECRET_ERROR)))
+    query = f"a failing query ({error})"
+    with TestClient(app, raise_server_exceptions=False) as c, caplog.at_level("ERROR", logger="cgrs.server"):
+        r = c.get("/api/search", params={"q": query})
+        assert r.status_code == 500 and r.json()["message"] == "the server could not answer this request; the server log says why"
+        assert "PASS" not in r.text and "SECRETKEY" not in r.text and "127.0.0.1" not in r.text
+        assert "SECRETKEY" in caplog.text and error in caplog.text
+        monkeypatch.setattr(pipe, "encode_queries", real)
+        r = c.get("/api/search", params={"q": query})
+        assert r.status_code == 200 and len(r.json()["hits"]) == 20
 
 
-def test_a_vanished_gallery_file_is_a_500_that_does_not_leak_its_path(pipe_and_gallery, tmp_path):
+def test_a_vanished_gallery_file_is_a_404_that_does_not_leak_its_path(pipe_and_gallery, tmp_path):
     from fastapi.testclient import TestClient
 
     from cgrs.data.dataset import GalleryImage
@@ -339,12 +364,143 @@ def test_a_vanished_gallery_file_is_a_500_that_does_not_leak_its_path(pipe_and_g
 
     pipe, gallery = pipe_and_gallery
     images = list(gallery.images)
+    (tmp_path / "gone.jpg").write_bytes(images[0].path.read_bytes())
     images[0] = GalleryImage(images[0].image_id, tmp_path / "gone.jpg")
     with TestClient(create_app(pipe, GalleryIndex(images, gallery.vectors, gallery.index), warm_up=False)) as c:
+        (tmp_path / "gone.jpg").unlink()
         for params in ({}, {"size": 64}):
             r = c.get(f"/api/images/{images[0].image_id}", params=params)
-            assert r.status_code == 500 and "cannot be read" in r.json()["message"]
+            assert r.status_code == 404 and "no gallery image" in r.json()["message"]
             assert str(tmp_path) not in r.text
+
+
+def _client_over(pipe, gallery, images, **kwargs):
+    """A TestClient over the same vectors with other ids or files (row i is still gallery row i)."""
+    from fastapi.testclient import TestClient
+
+    from cgrs.pipeline import GalleryIndex
+    from cgrs.server import create_app
+
+    return TestClient(create_app(pipe, GalleryIndex(images, gallery.vectors, gallery.index), warm_up=False, **kwargs))
+
+
+def test_hits_name_their_image_by_url_never_by_server_path(client, pipe_and_gallery, small_gallery):
+    """Issue 19.1: each hit has a relative image URL and its file name; no server path anywhere."""
+    _, gallery = pipe_and_gallery
+    r = client.get("/api/search", params={"q": "a river crossing a forest", "k": 5})
+    assert r.status_code == 200 and str(small_gallery) not in r.text and "/images/" not in r.text.replace("/api/images/", "")
+    for hit in r.json()["hits"]:
+        assert "path" not in hit
+        image = gallery.images[gallery.row_of[hit["image_id"]]]
+        assert hit["file_name"] == image.path.name and hit["image_url"].startswith("/api/images/")
+        assert client.get(hit["image_url"]).content == image.path.read_bytes()
+
+
+def test_a_replaced_gallery_file_is_not_served(pipe_and_gallery, tmp_path):
+    """Issue 18.11: a file swapped for a symlink to /etc/hostname, or rewritten, after start-up is a 404;
+    so is a symlink to an identical copy outside the gallery folder."""
+    from cgrs.data.dataset import GalleryImage
+
+    pipe, gallery = pipe_and_gallery
+    folder = tmp_path / "g"
+    folder.mkdir()
+    images = []
+    for image in gallery.images:
+        (folder / image.path.name).write_bytes(image.path.read_bytes())
+        images.append(GalleryImage(image.image_id, folder / image.path.name))
+    swapped, rewritten, moved, kept = images[0], images[1], images[2], images[3]
+    with _client_over(pipe, gallery, images) as c:
+        swapped.path.unlink()
+        swapped.path.symlink_to("/etc/hostname")
+        rewritten.path.write_bytes(kept.path.read_bytes())
+        (tmp_path / "outside.jpg").write_bytes(moved.path.read_bytes())
+        moved.path.unlink()
+        moved.path.symlink_to(tmp_path / "outside.jpg")
+        for image in (swapped, rewritten, moved):
+            for params in ({}, {"size": 32}):
+                r = c.get(f"/api/images/{image.image_id}", params=params)
+                assert r.status_code == 404, (image.image_id, params)
+                assert Path("/etc/hostname").read_bytes() not in r.content and str(tmp_path) not in r.text
+        assert c.get(f"/api/images/{kept.image_id}").content == kept.path.read_bytes()
+
+
+def test_odd_ids_are_served_and_serialised(pipe_and_gallery):
+    """Issues 18.12 and 18.2, over a real socket: an id with a new line (or ?, #, %2F) has a working image
+    URL; an id holding a lone surrogate (an undecodable file name) does not crash the JSON answer."""
+    import httpx
+
+    from cgrs.data.dataset import GalleryImage
+    from cgrs.pipeline import GalleryIndex
+    from cgrs.server import create_app
+
+    pipe, gallery = pipe_and_gallery
+    odd = ["two\nlines ", "caf\udce9 ", "a?b#c&d=%2F "]
+    images = [GalleryImage(odd[i % 3] + image.image_id, image.path) for i, image in enumerate(gallery.images)]
+    path_of = {image.image_id: image.path for image in images}
+    app = create_app(pipe, GalleryIndex(images, gallery.vectors, gallery.index), warm_up=False)
+    with serving(app) as (host, port), httpx.Client(base_url=f"http://{host}:{port}", timeout=60) as c:
+        r = c.get("/api/search", params={"q": "a beach with waves", "k": 24})
+        assert r.status_code == 200, r.text[:300]
+        r.content.decode("ascii")  # the body is plain ASCII JSON
+        hits = r.json()["hits"]
+        assert {h["image_id"] for h in hits} == set(path_of)
+        for hit in hits:
+            if "\udce9" not in hit["image_id"]:
+                served = c.get(hit["image_url"])
+                assert served.status_code == 200, hit["image_url"]
+                assert served.content == path_of[hit["image_id"]].read_bytes()
+
+
+def test_health_names_the_alpha_source_without_a_file_path(pipe_and_gallery, monkeypatch):
+    """Issues 18.12 and 19.2: a calibrated alpha is said in plain words; the calibration file's path is not."""
+    from cgrs.fusion.calibration import FusionSettings
+
+    pipe, gallery = pipe_and_gallery
+    calibrated = FusionSettings(1.0, "none", "calibrated: /usr/lib/python3/site-packages/cgrs/assets/calibration.json")
+    monkeypatch.setattr(pipe, "fusion_settings", lambda alpha=None: calibrated if alpha is None else FusionSettings(alpha, "none", "argument"))
+    monkeypatch.setattr(type(pipe.captioner), "id", "retrieval:test@ref-0123", raising=False)
+    with _client_over(pipe, gallery, gallery.images) as c:
+        body = c.get("/api/health").json()
+        assert "site-packages" not in json.dumps(body) and "calibration.json" not in json.dumps(body)
+        assert body["alpha_source"] == "calibrated for caption transfer"
+        assert body["alpha_note"] == "alpha 1 (calibrated for caption transfer: captions do not change the order)"
+        answer = c.get("/api/search", params={"q": "a harbor", "alpha": 0.25}).json()
+        assert answer["alpha_note"].startswith("alpha 0.25 (set in the request")
+
+
+def test_each_request_alpha_takes_alpha_and_normalisation_from_the_library(pipe_and_gallery, monkeypatch):
+    """Issue 20.1: the service fuses with what ``Pipeline.fusion_settings(alpha)`` returns for that alpha."""
+    from cgrs.fusion.calibration import FusionSettings
+
+    pipe, gallery = pipe_and_gallery
+    asked = []
+
+    def settings(alpha=None):
+        asked.append(alpha)
+        return FusionSettings(0.3, "none", "paper default") if alpha is None else FusionSettings(alpha, "zscore", "argument")
+
+    monkeypatch.setattr(pipe, "fusion_settings", settings)
+    with _client_over(pipe, gallery, gallery.images) as c:
+        body = c.get("/api/search", params={"q": "tennis courts beside a road", "k": 12, "alpha": 0.6}).json()
+    assert 0.6 in asked and body["fusion"]["normalization"] == "zscore"
+    hits = sorted(body["hits"], key=lambda h: h["coarse_rank"])
+    coarse = np.array([h["coarse_score"] for h in hits], np.float32)
+    sem = np.array([-1.0 if h["caption_score"] is None else h["caption_score"] for h in hits], np.float32)
+    final = fuse(coarse, sem, 0.6, "zscore")
+    order = np.argsort(-final, kind="stable")
+    assert [h["image_id"] for h in body["hits"]] == [hits[i]["image_id"] for i in order]
+    assert [h["final_score"] for h in body["hits"]] == pytest.approx(final[order].tolist(), abs=1e-5)
+
+
+def test_docs_work_offline(client):
+    """Issue 19.10: /docs loads Swagger UI from this server (the swagger-ui-py package), not from a CDN."""
+    pytest.importorskip("swagger_ui")
+    page = client.get("/docs")
+    assert page.status_code == 200 and "swagger-ui" in page.text
+    assert not re.search(r"(src|href)=[\"']?(https?:)?//", page.text), page.text
+    for asset in re.findall(r"(?:src|href)=\"(/docs-assets/[^\"]+)\"", page.text):
+        assert client.get(asset).status_code == 200, asset
+    assert len(re.findall("/docs-assets/", page.text)) == 2
 
 
 # -- HEAD answers like GET, without a body -----------------------------------------------------------

@@ -4,39 +4,66 @@
 the index are loaded once, before the first request). Endpoints:
 
 - ``GET /api/search?q=&k=&alpha=``: the top-k ranked by the fused score, with every score that
-  placed each image and the fusion's inputs, so a client can re-sort for another alpha itself;
+  placed each image and the fusion's inputs, so a client can re-sort for another alpha itself; each
+  hit names its image by URL (``image_url``), never by the server's file path;
 - ``GET /api/images/{image_id}`` (``?size=`` for a JPEG thumbnail): only images of the gallery,
-  looked up by id in the gallery's id map; no part of the request path is ever joined to a file path;
-- ``GET /api/health``; ``GET /openapi.json`` and ``/docs``; ``GET /`` the page (``static/``).
+  looked up by id in the gallery's id map (no part of the request path is ever joined to a file path),
+  and only while the file still resolves inside the gallery root and holds the indexed content;
+- ``GET /api/health``; ``GET /openapi.json`` and ``/docs`` (Swagger UI served from the
+  ``swagger-ui-py`` package, no CDN); ``GET /`` the page (``static/``).
+
+A failure answers a generic 500: what failed (a model error may name a URL) goes to the server log only.
 
 HEAD on each of them answers like GET without the body (``HeadAsGet``).
 """
 
 # No ``from __future__ import annotations``: FastAPI must see the endpoint annotations, which use locals.
+import hashlib
+import importlib.util
 import io
 import json
+import logging
+import os
 from pathlib import Path
 from typing import Annotated, Any, Optional
 
 from fastapi import FastAPI, Query, Request
 from fastapi.exceptions import RequestValidationError
+from fastapi.openapi.docs import get_swagger_ui_html
 from fastapi.responses import FileResponse, JSONResponse, Response
 from fastapi.staticfiles import StaticFiles
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, Field, create_model
 from starlette.concurrency import run_in_threadpool
+from starlette.convertors import Convertor, register_url_convertor
 
+from ..data.dataset import GalleryImage
 from ..errors import CgrsError, ImageLoadError
 from ..pipeline import GalleryIndex, Pipeline
 from ..pipeline.ranking import Hit
-from .service import LRUCache, ProgressFactory, SearchService, ServiceLimits
+from .service import PRIVATE_HIT_FIELDS, LRUCache, ProgressFactory, SearchService, ServiceLimits
 
 STATIC = Path(__file__).resolve().parent / "static"
 WEB_IMAGE_TYPES = {".jpg": "image/jpeg", ".jpeg": "image/jpeg", ".png": "image/png", ".webp": "image/webp",
                    ".gif": "image/gif"}
+FAILED = {"message": "the server could not answer this request; the server log says why"}
+log = logging.getLogger("cgrs.server")
 
+
+class AnyText(Convertor):
+    """A path parameter matching any text, new lines included (Starlette's ``path`` stops at one)."""
+
+    regex = "(?s:.*)"
+    convert = to_string = staticmethod(str)
+
+
+register_url_convertor("anytext", AnyText())
 
 # -- response models (for the OpenAPI spec) ---------------------------------------------------------
-HitModel = Hit  # one definition of a hit: the ranking core's (cgrs.pipeline.ranking.Hit)
+# One definition of a hit, the ranking core's (cgrs.pipeline.ranking.Hit), less the server-side fields.
+HitModel = create_model("ApiHit", **{name: (f.annotation, f) for name, f in Hit.model_fields.items()
+                                     if name not in PRIVATE_HIT_FIELDS},
+                        image_url=(str, Field(description="the image, relative to the server (?size=N: a thumbnail)")),
+                        file_name=(str, Field(description="the image's file name, without its folder")))
 
 
 class FusionModel(BaseModel):
@@ -50,8 +77,9 @@ class SearchResponse(BaseModel):
     query: str
     k: int
     alpha: float
+    alpha_note: str = Field(description="the alpha and where it came from, in plain words")
     fusion: FusionModel
-    hits: list[Hit]
+    hits: list[HitModel]
     cached: bool = Field(description="this exact (query, k, alpha) was answered before")
     stage1_cached: bool = Field(description="stage 1 and caption scores came from the candidate cache (or from "
                                             "another request for the same query computing them at the same time)")
@@ -66,10 +94,12 @@ class HealthResponse(BaseModel):
     rescorer: Optional[str]
     captioner: str
     text_encoder: str
-    top_k: int
+    k: int = Field(description="the default number of results")
+    top_k: int = Field(description="how many candidates the pipeline re-ranks by caption")
     max_k: int
     alpha: float
     alpha_source: str = Field(description="where the default alpha came from: flag or config, calibration, paper default")
+    alpha_note: str = Field(description="the default alpha and its source in plain words")
     normalization: str
     max_query_chars: int
     cache: dict[str, Any]
@@ -111,7 +141,7 @@ def create_app(pipeline: Pipeline, gallery: GalleryIndex, *, limits: ServiceLimi
     lim = service.limits
     thumbnails: LRUCache[bytes] = LRUCache(thumbnail_cache)
 
-    app = FastAPI(title=f"{title} search API", version="1",
+    app = FastAPI(title=f"{title} search API", version="1", docs_url=None, redoc_url=None,
                   description="Caption-guided text-to-image retrieval over one gallery: stage-1 dual-encoder "
                               "search, then the top-k re-ranked by caption similarity.")
     app.state.service = service
@@ -121,9 +151,12 @@ def create_app(pipeline: Pipeline, gallery: GalleryIndex, *, limits: ServiceLimi
         errors = list(exc.errors())
         return JSONResponse(status_code=422, content={"message": _validation_message(errors), "detail": _clean(errors)})
 
-    @app.exception_handler(CgrsError)
-    async def _failed(_request: Request, exc: CgrsError) -> JSONResponse:
-        return JSONResponse(status_code=500, content={"message": str(exc), "detail": type(exc).__name__})
+    @app.exception_handler(Exception)
+    async def _failed(request: Request, exc: Exception) -> JSONResponse:
+        log.error("%s %s failed: %s: %s", request.method, request.url.path, type(exc).__name__, exc, exc_info=exc)
+        return JSONResponse(status_code=500, content=FAILED)
+
+    app.add_exception_handler(CgrsError, _failed)  # answered here; any other exception is re-raised to the log
 
     def reject(name: str, message: str) -> RequestValidationError:
         return RequestValidationError([{"loc": ("query", name), "msg": message, "type": "value_error"}])
@@ -132,7 +165,7 @@ def create_app(pipeline: Pipeline, gallery: GalleryIndex, *, limits: ServiceLimi
              responses={422: {"description": "a parameter outside its bounds (the message names it)"}})
     async def search(
         q: Annotated[str, Query(min_length=1, max_length=lim.max_query_chars, description="the query text")],
-        k: Annotated[Optional[int], Query(ge=1, le=service.max_k, description=f"candidates re-ranked (default {service.default_k})")] = None,
+        k: Annotated[Optional[int], Query(ge=1, le=service.max_k, description=f"how many results (default {service.default_k})")] = None,
         alpha: Annotated[Optional[float], Query(ge=0.0, le=1.0, allow_inf_nan=False, description=f"weight of the coarse score (default {service.fusion.alpha})")] = None,
     ) -> Response:
         """The top-k of the query, ranked by the fused score (``hits`` in final order)."""
@@ -143,31 +176,31 @@ def create_app(pipeline: Pipeline, gallery: GalleryIndex, *, limits: ServiceLimi
         if answer is None:  # models run in the thread pool, one computation at a time
             answer, cached = await run_in_threadpool(service.search, q, k, alpha)
         body = dict(answer, cached=cached)
-        return Response(json.dumps(body, ensure_ascii=False), media_type="application/json",
+        return Response(json.dumps(body), media_type="application/json",  # ASCII: any id serialises
                         headers={"X-Cache": "hit" if cached else "miss"})
 
-    @app.get("/api/images/{image_id:path}", tags=["images"],
+    root = gallery_root(gallery.images)
+
+    @app.get("/api/images/{image_id:anytext}", tags=["images"],
              responses={200: {"content": {"image/jpeg": {}, "image/png": {}}}, 404: {"description": "not a gallery image"}})
     def image(image_id: str,
               size: Annotated[Optional[int], Query(ge=16, le=1024, description="longest side of a JPEG thumbnail")] = None) -> Response:
         """A gallery image by id (the original file, or a thumbnail with ``size``)."""
         row = gallery.row_of.get(image_id)
-        if row is None:
-            return JSONResponse(status_code=404, content={"message": f"no gallery image with id {image_id[:200]!r}"})
-        path = gallery.images[row].path
-        web_type = WEB_IMAGE_TYPES.get(path.suffix.lower())
+        web_type = WEB_IMAGE_TYPES.get(gallery.images[row].path.suffix.lower()) if row is not None else None
         headers = {"Cache-Control": "public, max-age=3600", "X-Content-Type-Options": "nosniff"}
-        unreadable = JSONResponse(status_code=500, content={"message": f"gallery image {image_id!r} cannot be read on the server"})
-        if size is None and web_type:
-            return FileResponse(path, media_type=web_type, headers=headers) if path.is_file() else unreadable
-        key = (row, size)
-        data = thumbnails.get(key)
+        data = thumbnails.get((row, size)) if row is not None and size else None
         if data is None:
+            data = indexed_bytes(gallery.images[row], root) if row is not None else None
+            if data is None:  # not an id, or its file changed since indexing: nothing about the file is said
+                return JSONResponse(status_code=404, content={"message": f"no gallery image with id {image_id[:200]!r}"})
+            if size is None and web_type:
+                return Response(data, media_type=web_type, headers=headers)
             try:
-                data = _jpeg(path, size)
+                data = _jpeg(data, size)
             except ImageLoadError:  # its message names the server's file path: not for the client
-                return unreadable
-            thumbnails.put(key, data)
+                return JSONResponse(status_code=500, content=FAILED)
+            thumbnails.put((row, size), data)
         return Response(data, media_type="image/jpeg", headers=headers)
 
     @app.get("/api/health", response_model=HealthResponse, tags=["service"])
@@ -180,6 +213,16 @@ def create_app(pipeline: Pipeline, gallery: GalleryIndex, *, limits: ServiceLimi
         return FileResponse(STATIC / "index.html", media_type="text/html", headers={"Cache-Control": "no-cache"})
 
     app.mount("/static", StaticFiles(directory=STATIC), name="static")
+    swagger = importlib.util.find_spec("swagger_ui")  # swagger-ui-py: the Swagger UI files, no CDN
+    if swagger is not None and swagger.origin:
+        app.mount("/docs-assets", StaticFiles(directory=Path(swagger.origin).parent / "static"), name="docs-assets")
+
+        @app.get("/docs", include_in_schema=False)
+        def docs() -> Response:
+            return get_swagger_ui_html(openapi_url=app.openapi_url, title=app.title, swagger_favicon_url="data:,",
+                                       swagger_js_url="/docs-assets/swagger-ui-bundle.js",
+                                       swagger_css_url="/docs-assets/swagger-ui.css",
+                                       swagger_ui_parameters={"validatorUrl": None})
     app.add_middleware(HeadAsGet)
     return app
 
@@ -206,11 +249,30 @@ class HeadAsGet:
         await self.app(dict(scope, method="GET"), receive, headers_only)
 
 
-def _jpeg(path: Path, size: int | None) -> bytes:
+def gallery_root(images: list[GalleryImage]) -> Path:
+    """The folder holding every gallery file, symlinks resolved, recorded at start-up with each file's
+    content hash (its key: computed once, when the gallery was indexed)."""
+    for image in images:
+        _ = image.key
+    return Path(os.path.commonpath([os.path.dirname(os.path.realpath(image.path)) for image in images] or ["/"]))
+
+
+def indexed_bytes(image: GalleryImage, root: Path) -> bytes | None:
+    """The image file's bytes while it resolves inside ``root`` and holds the content that was indexed
+    (its content hash is the image's key), else None. The bytes checked are the bytes served."""
+    try:
+        path = image.path.resolve(strict=True)
+        data = path.read_bytes() if path.is_relative_to(root) else None
+    except OSError:
+        return None
+    return data if data is not None and hashlib.sha256(data).hexdigest() == image.key else None
+
+
+def _jpeg(data: bytes, size: int | None) -> bytes:
     """The image as JPEG bytes, its longest side at most ``size``."""
     from ..data.images import load_image
 
-    image = load_image(path).convert("RGB")
+    image = load_image(io.BytesIO(data)).convert("RGB")
     if size:
         image.thumbnail((size, size))
     buffer = io.BytesIO()

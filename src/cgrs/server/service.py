@@ -3,10 +3,10 @@ by many threads.
 
 Two LRU caches, each thread-safe:
 
-- *candidates* per ``(query, k)``: stage 1 (and the optional rescorer) plus the caption scores of
+- *candidates* per ``(query, k, options)``: stage 1 (and the optional rescorer) plus the caption scores of
   the top-k, i.e. everything that costs model time. A new alpha for a query already seen only
   re-fuses these numbers (microseconds); stage 1 never runs again.
-- *answers* per ``(query, k, alpha)``: the finished JSON-ready response.
+- *answers* per ``(query, k, options, fusion)``: the finished JSON-ready response.
 
 A cached answer needs no model (the app serves it on the event loop). Model calls are serialised by
 a compute lock (a torch model and a captioner are not promised to be thread-safe, and on a CPU box
@@ -23,14 +23,16 @@ from concurrent.futures import Future
 from dataclasses import dataclass
 from functools import cached_property
 from typing import Any, Callable, Generic, Hashable, TypeVar
+from urllib.parse import quote
 
 import cachetools
 
-from ..fusion import resolve_normalization
+from ..fusion.calibration import FusionSettings
 from ..pipeline import GalleryIndex, Pipeline
-from ..pipeline.ranking import Candidates, rank_candidates
+from ..pipeline.ranking import Candidates, Hit, rank_candidates
 
 ProgressFactory = Callable[[str, int], Callable[[int], None]]
+PRIVATE_HIT_FIELDS = {"path"}  # a hit's fields a client never sees (the server's file path)
 
 V = TypeVar("V")
 
@@ -84,12 +86,31 @@ class ServiceLimits:
 
 @dataclass
 class CandidateSet:
-    """Everything about one (query, k) that took model time: its candidates (one row, caption scores set),
-    their stored captions in coarse order, and how many queries shared the model batch."""
+    """Everything about one (query, k, options) that took model time: its candidates (one row, caption
+    scores set) and how many queries shared the model batch."""
 
     candidates: Candidates
-    captions: list[str | None]
     batch: int = 1
+
+
+Options = tuple[tuple[str, Any], ...]  # keyword arguments of Pipeline.candidates beyond (texts, k), hashable
+
+
+def alpha_note(fusion: FusionSettings, captioner_id: str) -> tuple[str, str]:
+    """(where the alpha came from, the alpha in plain words), without file paths, e.g. ("calibrated for
+    caption transfer", "alpha 1 (calibrated for caption transfer: captions do not change the order)")."""
+    source = fusion.source
+    if source.startswith("calibrated"):
+        label = "calibrated for " + ("caption transfer" if captioner_id.startswith("retrieval:")
+                                     else captioner_id.split("?")[0])
+    elif source.startswith("paper default"):
+        label = "the paper's default; this captioner is not calibrated"
+    else:
+        label = "set in the request" if source == "argument" else "set by --alpha or the config"
+    a = fusion.alpha
+    effect = ("captions do not change the order" if a == 1 else "only the captions decide the order" if a == 0
+              else f"the image match weighs {a:g}, the caption match {1 - a:g}")
+    return label, f"alpha {a:g} ({label}: {effect})"
 
 
 class SearchService:
@@ -103,8 +124,8 @@ class SearchService:
         self.answers: LRUCache[dict[str, Any]] = LRUCache(self.limits.answer_cache)
         self._compute = threading.Lock()
         self._queue_lock = threading.Lock()
-        self._queue: list[tuple[str, int]] = []
-        self._inflight: dict[tuple[str, int], Future] = {}
+        self._queue: list[tuple[str, int, Options]] = []
+        self._inflight: dict[tuple[str, int, Options], Future] = {}
         self.computed = 0  # how many (query, k) ran the models: for tests and /api/health
         self.started = time.time()
 
@@ -114,15 +135,13 @@ class SearchService:
         return self.pipeline.config
 
     @cached_property
-    def fusion(self):
-        """The pipeline's fusion settings (explicit alpha, calibrated, or the paper's), fixed at start-up."""
+    def fusion(self) -> FusionSettings:
+        """The default fusion (explicit alpha, calibrated, or the paper's), fixed at start-up."""
         return self.pipeline.fusion_settings()
 
-    @property
-    def normalization(self) -> str:
-        """The concrete normalisation of this service's candidate lists ("auto" resolved: a server's lists
-        are rescored exactly when a rescorer is configured)."""
-        return resolve_normalization(self.fusion.normalization, bool(self.config.rescorer))
+    def fusion_for(self, alpha: float | None) -> FusionSettings:
+        """The alpha and normalisation of a request: the library's, from one call (no rule of its own here)."""
+        return self.fusion if alpha is None else self.pipeline.fusion_settings(alpha)
 
     @property
     def default_k(self) -> int:
@@ -152,29 +171,30 @@ class SearchService:
 
     def describe(self) -> dict[str, Any]:
         pipe, cfg = self.pipeline, self.config
+        source, note = alpha_note(self.fusion, pipe.captioner.id)
         return {
             "images": len(self.gallery),
             "encoder": pipe.encoder.id,
             "rescorer": getattr(pipe.rescorer, "id", None) if cfg.rescorer else None,
             "captioner": pipe.captioner.id,
             "text_encoder": pipe.text_encoder.id,
-            "top_k": self.default_k,
+            "k": self.default_k,
+            "top_k": cfg.top_k,
             "max_k": self.max_k,
             "alpha": self.fusion.alpha,
-            "alpha_source": self.fusion.source,
-            "normalization": self.normalization,
+            "alpha_source": source,
+            "alpha_note": note,
+            "normalization": self.fusion.normalization,
             "max_query_chars": self.limits.max_query_chars,
         }
 
     # -- the two cached steps ---------------------------------------------------------------------
-    def _candidates(self, query: str, k: int) -> tuple[CandidateSet, bool]:
+    def _candidates(self, key: tuple[str, int, Options]) -> tuple[CandidateSet, bool]:
         """(candidates, whether they came from the cache or another request's computation).
 
-        A new (query, k) joins a queue; whichever request holds the compute lock runs everything
-        queued as one batch (batched text encoders are several times faster per query than one
-        query at a time), so concurrent new queries share forward passes and identical ones are
-        computed once."""
-        key = (query, k)
+        A new (query, k, options) joins a queue; whichever request holds the compute lock runs everything
+        queued as one batch (batched text encoders are several times faster per query than one query at
+        a time), so concurrent new queries share forward passes and identical ones are computed once."""
         found = self.candidates.get(key)
         if found is not None:
             return found, True
@@ -197,56 +217,55 @@ class SearchService:
                     self._run_batch(batch)
         return future.result(), joined
 
-    def _run_batch(self, keys: list[tuple[str, int]]) -> None:
-        """Compute the queued keys (grouped by k) and resolve their futures, errors included."""
-        by_k: dict[int, list[str]] = {}
-        for query, k in keys:
-            by_k.setdefault(k, []).append(query)
-        for k, queries in by_k.items():
+    def _run_batch(self, keys: list[tuple[str, int, Options]]) -> None:
+        """Compute the queued keys (grouped by k and options) and resolve their futures, errors included."""
+        groups: dict[tuple[int, Options], list[str]] = {}
+        for query, k, options in keys:
+            groups.setdefault((k, options), []).append(query)
+        for (k, options), queries in groups.items():
             try:
-                results = self._compute_candidates(queries, k)
+                cand = self.pipeline.candidates(self.gallery, queries, k, **dict(options))
+                results = [CandidateSet(cand.select(slice(q, q + 1)), len(queries)) for q in range(len(queries))]
                 error = None
             except BaseException as exc:  # noqa: BLE001  handed to every waiting request
                 results, error = None, exc
             with self._queue_lock:
                 for i, query in enumerate(queries):
-                    future = self._inflight.pop((query, k))
+                    future = self._inflight.pop((query, k, options))
                     if error is None:
-                        self.candidates.put((query, k), results[i])
+                        self.candidates.put((query, k, options), results[i])
                         self.computed += 1
                         future.set_result(results[i])
                     else:
                         future.set_exception(error)
 
-    def _compute_candidates(self, queries: list[str], k: int) -> list[CandidateSet]:
-        pipe, gallery = self.pipeline, self.gallery
-        cand = pipe.candidates(gallery, queries, k)
-        return [CandidateSet(cand.select(slice(q, q + 1)),
-                             pipe.captions_for([gallery.images[r] for r in cand.rows[q].tolist()]), len(queries))
-                for q in range(len(queries))]
+    def key(self, query: str, k: int | None, alpha: float | None, options: dict[str, Any] | None = None) -> tuple:
+        """The cache key: the query stripped of surrounding white space, k, the options of
+        ``Pipeline.candidates`` (hashable values) and the request's fusion settings."""
+        return (query.strip(), self.default_k if k is None else int(k), tuple(sorted((options or {}).items())),
+                self.fusion_for(alpha))
 
-    def key(self, query: str, k: int | None, alpha: float | None) -> tuple[str, int, float]:
-        """The cache key: the query stripped of surrounding white space, defaults filled in."""
-        return (query.strip(), self.default_k if k is None else int(k),
-                float(self.fusion.alpha if alpha is None else alpha))
-
-    def lookup(self, query: str, k: int | None = None, alpha: float | None = None) -> dict[str, Any] | None:
+    def lookup(self, query: str, k: int | None = None, alpha: float | None = None, **options: Any) -> dict[str, Any] | None:
         """The cached answer, or None; never runs a model (cheap enough for the event loop)."""
-        return self.answers.get(self.key(query, k, alpha))
+        return self.answers.get(self.key(query, k, alpha, options))
 
-    def search(self, query: str, k: int | None = None, alpha: float | None = None) -> tuple[dict[str, Any], bool]:
-        """The ranked answer and whether it was a cache hit. Parameters are assumed validated
-        (the API does it)."""
-        key = self.key(query, k, alpha)
-        query, k, alpha = key
+    def search(self, query: str, k: int | None = None, alpha: float | None = None,
+               **options: Any) -> tuple[dict[str, Any], bool]:
+        """The ranked answer and whether it was a cache hit. Parameters are assumed validated (the API
+        does it); ``options`` go to ``Pipeline.candidates``."""
+        key = self.key(query, k, alpha, options)
+        query, k, opts, fusion = key
         answer = self.answers.peek(key)
         if answer is not None:
             return answer, True
         started = time.perf_counter()
-        cand, from_cache = self._candidates(query, k)
+        cand, from_cache = self._candidates((query, k, opts))
         t = time.perf_counter()
-        answer = self._fuse(query, k, alpha, cand)
-        answer["timings_ms"] = dict(cand.candidates.timings_ms) if not from_cache else {}
+        ranked = rank_candidates(cand.candidates, fusion.alpha, fusion.normalization)
+        hits = self.pipeline.results(self.gallery, ranked, [query])[0].hits
+        answer = {"query": query, "k": k, "alpha": fusion.alpha, "alpha_note": alpha_note(fusion, self.pipeline.captioner.id)[1],
+                  "fusion": ranked.fusion_summary(), "hits": [self.api_hit(hit) for hit in hits],
+                  "timings_ms": dict(cand.candidates.timings_ms) if not from_cache else {}}
         answer["timings_ms"]["fusion"] = (time.perf_counter() - t) * 1e3
         answer["timings_ms"]["total"] = (time.perf_counter() - started) * 1e3
         answer["stage1_cached"] = from_cache
@@ -254,13 +273,17 @@ class SearchService:
         self.answers.put(key, answer)
         return answer, False
 
-    def _fuse(self, query: str, k: int, alpha: float, cand: CandidateSet) -> dict[str, Any]:
-        ranked = rank_candidates(cand.candidates, alpha, self.normalization)
-        by_row = dict(zip(cand.candidates.rows[0].tolist(), cand.captions))
-        hits = ranked.hits(0, self.gallery.ids, [by_row[r] for r in ranked.rows[0].tolist()])
-        return {"query": query, "k": k, "alpha": alpha, "fusion": ranked.fusion_summary(),
-                "hits": [hit.as_dict() for hit in hits]}
+    def api_hit(self, hit: Hit) -> dict[str, Any]:
+        """A hit as the API shows it: no server file path; the image's URL and its file name instead."""
+        image = self.gallery.images[self.gallery.row_of[hit.image_id]]
+        return {**hit.model_dump(exclude=PRIVATE_HIT_FIELDS), "image_url": image_url(hit.image_id),
+                "file_name": image.path.name}
 
     def stats(self) -> dict[str, Any]:
         return {"answers": self.answers.stats(), "candidates": self.candidates.stats(), "computed": self.computed,
                 "uptime_s": round(time.time() - self.started, 1)}
+
+
+def image_url(image_id: str) -> str:
+    """The API's URL of a gallery image, relative (any id, lone surrogates of undecodable names included)."""
+    return "/api/images/" + quote(image_id.encode("utf-8", "surrogateescape"), safe="")
