@@ -9,6 +9,7 @@ import io
 import json
 import re
 import socket
+import sys
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -501,6 +502,69 @@ def test_docs_work_offline(client):
     for asset in re.findall(r"(?:src|href)=\"(/docs-assets/[^\"]+)\"", page.text):
         assert client.get(asset).status_code == 200, asset
     assert len(re.findall("/docs-assets/", page.text)) == 2
+
+
+@pytest.fixture
+def where_model(monkeypatch):
+    """``cgrs.data.filters.Where``; until the library has it, a stand-in with the contract's fields."""
+    import types
+    from datetime import date
+    from typing import Literal, Optional
+
+    from pydantic import BaseModel, ConfigDict
+
+    try:
+        from cgrs.data.filters import Where
+    except ImportError:
+        class Where(BaseModel):
+            model_config = ConfigDict(frozen=True, extra="forbid")
+            near: Optional[tuple[float, float]] = None
+            within_km: Optional[float] = None
+            bbox: Optional[tuple[float, float, float, float]] = None
+            after: Optional[date] = None
+            before: Optional[date] = None
+            folder: Optional[str] = None
+            platform: Optional[Literal["drone", "satellite", "ground"]] = None
+            min_score: Optional[float] = None
+
+        monkeypatch.setitem(sys.modules, "cgrs.data.filters", types.ModuleType("cgrs.data.filters"))
+        sys.modules["cgrs.data.filters"].Where = Where
+    return Where
+
+
+def test_filters_example_and_dedupe_reach_the_library(pipe_and_gallery, monkeypatch, where_model):
+    """Issue 22's query parameters become one ``Where`` and the ``like`` / ``dedupe`` arguments of
+    ``Pipeline.candidates`` (recorded here; the filtering itself is the library's)."""
+    pipe, gallery = pipe_and_gallery
+    calls, real = [], pipe.candidates
+
+    def candidates(gallery, texts, k=None, **options):
+        calls.append((list(texts), options))
+        return real(gallery, texts, k)
+
+    monkeypatch.setattr(pipe, "candidates", candidates)
+    like = gallery.images[5].image_id
+    with _client_over(pipe, gallery, gallery.images) as c:
+        params = {"q": "a parking lot", "near": "47.37,8.54", "within": 2, "bbox": "170,-10,-170,10", "after": "2024-05-01",
+                  "before": "2024-06-01", "folder": "drone/day1", "platform": "drone", "min_score": 0.1, "dedupe": 0.97}
+        r = c.get("/api/search", params=params)
+        assert r.status_code == 200, r.text
+        assert calls[-1] == (["a parking lot"], {"dedupe": 0.97, "where": where_model(
+            near=(47.37, 8.54), within_km=2, bbox=(170, -10, -170, 10), after="2024-05-01", before="2024-06-01",
+            folder="drone/day1", platform="drone", min_score=0.1)})
+        assert c.get("/api/search", params=params).headers["x-cache"] == "hit"
+        assert c.get("/api/search", params=dict(params, folder="drone/day2")).headers["x-cache"] == "miss"
+        assert len(calls) == 2
+        r = c.get("/api/search", params={"like": like, "k": 5})
+        assert r.status_code == 200 and r.json()["like"] == like and calls[-1] == ([""], {"like": like})
+        c.get("/api/search", params={"q": "a parking lot"})
+        assert calls[-1] == (["a parking lot"], {})  # no filter: the plain call
+        for bad, name in [({"near": "47.3"}, "near"), ({"near": "a,b"}, "near"), ({"platform": "boat"}, "platform"),
+                          ({"after": "last week"}, "after"), ({"within": -1}, "within"), ({"like": "nosuchimage"}, "like"),
+                          ({"dedupe": 1.5}, "dedupe")]:
+            r = c.get("/api/search", params={"q": "x", **bad})
+            assert r.status_code == 422 and r.json()["message"].startswith(f"invalid request: {name}: "), (bad, r.text)
+        assert c.get("/api/search", params={"folder": "x"}).status_code == 422  # q or like is required
 
 
 # -- HEAD answers like GET, without a body -----------------------------------------------------------

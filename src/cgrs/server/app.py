@@ -32,7 +32,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.docs import get_swagger_ui_html
 from fastapi.responses import FileResponse, JSONResponse, Response
 from fastapi.staticfiles import StaticFiles
-from pydantic import BaseModel, Field, create_model
+from pydantic import BaseModel, Field, ValidationError, create_model
 from starlette.concurrency import run_in_threadpool
 from starlette.convertors import Convertor, register_url_convertor
 
@@ -80,6 +80,7 @@ class SearchResponse(BaseModel):
     alpha_note: str = Field(description="the alpha and where it came from, in plain words")
     fusion: FusionModel
     hits: list[HitModel]
+    like: Optional[str] = Field(None, description="the example image's id, when the search was by example")
     cached: bool = Field(description="this exact (query, k, alpha) was answered before")
     stage1_cached: bool = Field(description="stage 1 and caption scores came from the candidate cache (or from "
                                             "another request for the same query computing them at the same time)")
@@ -164,18 +165,34 @@ def create_app(pipeline: Pipeline, gallery: GalleryIndex, *, limits: ServiceLimi
     @app.get("/api/search", response_model=SearchResponse, tags=["search"],
              responses={422: {"description": "a parameter outside its bounds (the message names it)"}})
     async def search(
-        q: Annotated[str, Query(min_length=1, max_length=lim.max_query_chars, description="the query text")],
+        q: Annotated[Optional[str], Query(min_length=1, max_length=lim.max_query_chars, description="the query text (q, like, or both)")] = None,
         k: Annotated[Optional[int], Query(ge=1, le=service.max_k, description=f"how many results (default {service.default_k})")] = None,
         alpha: Annotated[Optional[float], Query(ge=0.0, le=1.0, allow_inf_nan=False, description=f"weight of the coarse score (default {service.fusion.alpha})")] = None,
+        near: Annotated[Optional[str], Query(description="LAT,LON: with within, only images taken within that many km")] = None,
+        within: Annotated[Optional[float], Query(gt=0, allow_inf_nan=False, description="km around near")] = None,
+        bbox: Annotated[Optional[str], Query(description="MIN_LON,MIN_LAT,MAX_LON,MAX_LAT (min_lon > max_lon: across the antimeridian)")] = None,
+        after: Annotated[Optional[str], Query(description="ISO date: taken on or after it")] = None,
+        before: Annotated[Optional[str], Query(description="ISO date: taken before it")] = None,
+        folder: Annotated[Optional[str], Query(max_length=1000, description="only images under this sub-folder of the gallery")] = None,
+        platform: Annotated[Optional[str], Query(description="drone | satellite | ground")] = None,
+        min_score: Annotated[Optional[float], Query(allow_inf_nan=False, description="only images whose stage-1 score is at least this")] = None,
+        like: Annotated[Optional[str], Query(max_length=1000, description="a gallery image id: search by that image")] = None,
+        dedupe: Annotated[Optional[float], Query(gt=0, le=1, description="hide hits within this cosine of a better hit")] = None,
     ) -> Response:
-        """The top-k of the query, ranked by the fused score (``hits`` in final order)."""
-        if not q.strip():
-            raise reject("q", "String should contain at least one non-space character")
-        answer = service.lookup(q, k, alpha)  # a cache hit is answered on the event loop
+        """The top-k of the query, ranked by the fused score (``hits`` in final order); filters restrict
+        the gallery before the top-k is taken."""
+        if not (q or "").strip() and like is None:
+            raise reject("q", "Field required: a query text with at least one non-space character, or like=<image id>")
+        if like is not None and like not in gallery.row_of:
+            raise reject("like", "not a gallery image id")
+        options = search_options(dict(near=near and near.split(","), within_km=within, bbox=bbox and bbox.split(","),
+                                      after=after, before=before, folder=folder, platform=platform, min_score=min_score),
+                                 like=like, dedupe=dedupe)
+        answer = service.lookup(q or "", k, alpha, **options)  # a cache hit is answered on the event loop
         cached = answer is not None
         if answer is None:  # models run in the thread pool, one computation at a time
-            answer, cached = await run_in_threadpool(service.search, q, k, alpha)
-        body = dict(answer, cached=cached)
+            answer, cached = await run_in_threadpool(service.search, q or "", k, alpha, **options)
+        body = dict(answer, like=like, cached=cached)
         return Response(json.dumps(body), media_type="application/json",  # ASCII: any id serialises
                         headers={"X-Cache": "hit" if cached else "miss"})
 
@@ -247,6 +264,25 @@ class HeadAsGet:
             await send(message)
 
         await self.app(dict(scope, method="GET"), receive, headers_only)
+
+
+WHERE_PARAMS = {"within_km": "within"}  # a field of cgrs.data.filters.Where -> its query parameter, where they differ
+
+
+def search_options(where: dict[str, Any], **options: Any) -> dict[str, Any]:
+    """Keyword arguments of ``Pipeline.candidates`` for a request: ``where`` (a ``Where`` when a filter
+    is given; its errors are a 422 naming the query parameter) and the options given."""
+    out = {name: value for name, value in options.items() if value is not None}
+    given = {name: value for name, value in where.items() if value is not None}
+    if given:
+        from ..data.filters import Where
+
+        try:
+            out["where"] = Where(**given)
+        except ValidationError as exc:
+            raise RequestValidationError([{**e, "loc": ("query", WHERE_PARAMS.get(e["loc"][0], e["loc"][0]) if e["loc"] else "where")}
+                                          for e in exc.errors()]) from None
+    return out
 
 
 def gallery_root(images: list[GalleryImage]) -> Path:
