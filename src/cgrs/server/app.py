@@ -37,7 +37,7 @@ from starlette.concurrency import run_in_threadpool
 from starlette.convertors import Convertor, register_url_convertor
 
 from ..data.dataset import GalleryImage
-from ..errors import CgrsError, ImageLoadError
+from ..errors import CgrsError
 from ..pipeline import GalleryIndex, Pipeline
 from ..pipeline.ranking import Hit
 from .service import PRIVATE_HIT_FIELDS, LRUCache, ProgressFactory, SearchService, ServiceLimits
@@ -66,19 +66,13 @@ HitModel = create_model("ApiHit", **{name: (f.annotation, f) for name, f in Hit.
                         file_name=(str, Field(description="the image's file name, without its folder")))
 
 
-class FusionModel(BaseModel):
-    normalization: str = Field(description="none | minmax | zscore, applied per query over the k candidates")
-    coarse_input: str = Field(description="which hit field fusion uses as the coarse score: coarse_score or rescore")
-    missing_caption_score: float = Field(description="the caption score fusion uses for an image without a caption")
-    formula: str
-
-
 class SearchResponse(BaseModel):
     query: str
     k: int
     alpha: float
     alpha_note: str = Field(description="the alpha and where it came from, in plain words")
-    fusion: FusionModel
+    fusion: dict[str, Any] = Field(description="how final_score was made: normalization (none | minmax | zscore, "
+                                   "per query over the candidates), coarse_input, missing_caption_score, formula")
     hits: list[HitModel]
     like: Optional[str] = Field(None, description="the example image's id, when the search was by example")
     cached: bool = Field(description="this exact (query, k, alpha) was answered before")
@@ -106,24 +100,12 @@ class HealthResponse(BaseModel):
     cache: dict[str, Any]
 
 
-def _validation_message(errors: list[dict]) -> str:
-    parts = []
-    for error in errors:
-        loc = error.get("loc", ())
-        name = loc[-1] if loc else "request"
-        parts.append(f"{name}: {error.get('msg', 'invalid value')}")
-    return "invalid request: " + "; ".join(parts)
-
-
-def _clean(errors: list[dict]) -> list[dict]:
-    """Validation errors without the (possibly 10 kB) offending input echoed back."""
-    out = []
-    for error in errors:
-        item = {k: v for k, v in error.items() if k in ("loc", "msg", "type")}
-        if "ctx" in error:
-            item["ctx"] = {k: v if isinstance(v, (int, float, str, bool)) else str(v) for k, v in error["ctx"].items()}
-        out.append(item)
-    return out
+def _invalid_body(errors: list[dict]) -> dict:
+    """A 422 body: a message naming each parameter, and the errors without the (possibly 10 kB) input echoed."""
+    plain = (lambda ctx: {k: v if isinstance(v, (int, float, str, bool)) else str(v) for k, v in ctx.items()})
+    detail = [{k: plain(v) if k == "ctx" else v for k, v in e.items() if k in ("loc", "msg", "type", "ctx")} for e in errors]
+    return {"message": "invalid request: " + "; ".join(f"{(e.get('loc') or ['request'])[-1]}: {e.get('msg', 'invalid value')}"
+                                                      for e in errors), "detail": detail}
 
 
 def create_app(pipeline: Pipeline, gallery: GalleryIndex, *, limits: ServiceLimits | None = None,
@@ -149,8 +131,7 @@ def create_app(pipeline: Pipeline, gallery: GalleryIndex, *, limits: ServiceLimi
 
     @app.exception_handler(RequestValidationError)
     async def _invalid(_request: Request, exc: RequestValidationError) -> JSONResponse:
-        errors = list(exc.errors())
-        return JSONResponse(status_code=422, content={"message": _validation_message(errors), "detail": _clean(errors)})
+        return JSONResponse(status_code=422, content=_invalid_body(list(exc.errors())))
 
     @app.exception_handler(Exception)
     async def _failed(request: Request, exc: Exception) -> JSONResponse:
@@ -204,19 +185,17 @@ def create_app(pipeline: Pipeline, gallery: GalleryIndex, *, limits: ServiceLimi
               size: Annotated[Optional[int], Query(ge=16, le=1024, description="longest side of a JPEG thumbnail")] = None) -> Response:
         """A gallery image by id (the original file, or a thumbnail with ``size``)."""
         row = gallery.row_of.get(image_id)
-        web_type = WEB_IMAGE_TYPES.get(gallery.images[row].path.suffix.lower()) if row is not None else None
+        image = gallery.images[row] if row is not None else None
         headers = {"Cache-Control": "public, max-age=3600", "X-Content-Type-Options": "nosniff"}
-        data = thumbnails.get((row, size)) if row is not None and size else None
+        data = thumbnails.get((row, size)) if image else None
         if data is None:
-            data = indexed_bytes(gallery.images[row], root) if row is not None else None
+            data = indexed_bytes(image, root) if image else None
             if data is None:  # not an id, or its file changed since indexing: nothing about the file is said
                 return JSONResponse(status_code=404, content={"message": f"no gallery image with id {image_id[:200]!r}"})
+            web_type = WEB_IMAGE_TYPES.get(image.path.suffix.lower())
             if size is None and web_type:
                 return Response(data, media_type=web_type, headers=headers)
-            try:
-                data = _jpeg(data, size)
-            except ImageLoadError:  # its message names the server's file path: not for the client
-                return JSONResponse(status_code=500, content=FAILED)
+            data = _jpeg(data, size)  # an ImageLoadError is a generic 500 (its message names the file)
             thumbnails.put((row, size), data)
         return Response(data, media_type="image/jpeg", headers=headers)
 
