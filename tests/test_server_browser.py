@@ -119,6 +119,16 @@ def browser():
         b.close()
 
 
+def _update_doc_picture(shot: Path, name: str) -> None:
+    """Copy a screenshot into docs/ with CGRS_UPDATE_SCREENSHOT=1 only (the pictures change on purpose)."""
+    if os.environ.get("CGRS_UPDATE_SCREENSHOT") == "1":
+        from PIL import Image
+
+        # a 256-colour palette keeps the page legible at a third of the size
+        Image.open(shot).convert("RGB").quantize(256, method=Image.Quantize.MEDIANCUT, dither=Image.Dither.NONE) \
+            .save(REPO / "docs" / name, optimize=True)
+
+
 def _dom_order(page) -> list[str]:
     return page.eval_on_selector_all(".card", "cards => cards.map(c => c.dataset.imageId)")
 
@@ -203,12 +213,7 @@ def test_search_page_end_to_end(server, browser, tmp_path):
     shot = tmp_path / "search.png"
     page.screenshot(path=str(shot), full_page=True)
     assert shot.stat().st_size > 20_000
-    if os.environ.get("CGRS_UPDATE_SCREENSHOT") == "1":   # refresh the README's picture on purpose only
-        from PIL import Image
-
-        # a 256-colour palette keeps the page legible at a third of the size
-        Image.open(shot).convert("RGB").quantize(256, method=Image.Quantize.MEDIANCUT, dither=Image.Dither.NONE) \
-            .save(REPO / "docs" / "screenshot.png", optimize=True)
+    _update_doc_picture(shot, "screenshot.png")
     assert not errors, errors
     page.close()
 
@@ -279,17 +284,18 @@ def test_preview_load_more_address_and_exports(server, browser, tmp_path):
     for name in ("coarse", "caption", "stage-1 rank"):
         assert name in scores
     assert f"{hit['coarse_score']:.3f}" in scores
-    if os.environ.get("CGRS_UPDATE_SCREENSHOT") == "1":
-        page.screenshot(path=str(REPO / "docs" / "screenshot-preview.png"))
+    page.screenshot(path=str(tmp_path / "preview.png"))
+    _update_doc_picture(tmp_path / "preview.png", "screenshot-preview.png")
     page.click("#preview-close")
     assert not page.is_visible("#preview")
 
     # the address bar holds the search; moving alpha and reloading gives the same page
+    step = -0.05 if health["alpha"] >= 1 else 0.05
     page.focus("#alpha")
-    page.keyboard.press("ArrowRight")
+    page.keyboard.press("ArrowLeft" if step < 0 else "ArrowRight")
     order = _dom_order(page)
     query = parse_qs(urlparse(page.url).query)
-    assert query["q"] == [QUERY] and float(query["alpha"][0]) == pytest.approx(health["alpha"] + 0.05)
+    assert query["q"] == [QUERY] and float(query["alpha"][0]) == pytest.approx(health["alpha"] + step)
     page.reload()
     page.wait_for_function(f"document.querySelectorAll('.card').length === {k}", timeout=60_000)
     assert page.input_value("#q") == QUERY and _dom_order(page) == order
@@ -313,7 +319,7 @@ def test_preview_load_more_address_and_exports(server, browser, tmp_path):
 
     # filters and "more like this" go to the API and into the address bar
     page.click("#filters summary")
-    with page.expect_request(lambda r: "/api/search" in r.url and "folder=" in r.url) as request:
+    with page.expect_request(lambda r: "/api/search" in r.url and "min_score=" in r.url) as request:
         page.fill("#folder", "sub/dir")
         page.fill("#min_score", "0.2")
         page.press("#min_score", "Enter")
@@ -407,6 +413,6 @@ def test_api_docs_work_offline(server, browser):
     page.goto(server + "/docs")
     page.wait_for_selector(".swagger-ui .info .title", timeout=60_000)
     assert "search API" in page.inner_text(".swagger-ui .info .title")
-    page.wait_for_selector("text=/api/search")
+    page.locator(".opblock-summary-path", has_text="/api/search").first.wait_for()
     assert not outside, outside
     page.close()

@@ -379,13 +379,14 @@ async function init() {
   } catch (err) {
     showMessage("cannot reach the server: " + err);
   }
+  const searchable = () => $("q").value.trim() || state.like;
   $("search-form").addEventListener("submit", (ev) => {
     ev.preventDefault();
     if ($("q").value.trim()) state.like = null;
-    if ($("q").value.trim() || state.like) search();
+    if (searchable()) search();
   });
-  $("filter-form").addEventListener("change", () => { if (state.answer) search(); });
-  $("filter-form").addEventListener("submit", (ev) => { ev.preventDefault(); if (state.answer) search(); });
+  $("filter-form").addEventListener("change", () => { if (searchable()) search(); });
+  $("filter-form").addEventListener("submit", (ev) => { ev.preventDefault(); if (searchable()) search(); });
   $("alpha").addEventListener("input", (ev) => { setAlpha(ev.target.value); render(); saveUrl(); });
   for (const radio of document.querySelectorAll("input[name=order]")) {
     radio.addEventListener("change", (ev) => { state.order = ev.target.value; render(); saveUrl(); });
@@ -397,7 +398,7 @@ async function init() {
   $("like-clear").addEventListener("click", () => {
     state.like = null;
     $("like-chip").hidden = true;
-    if ($("q").value.trim()) search();
+    if (searchable()) search();
   });
   $("preview-like").addEventListener("click", () => searchLike($("preview").dataset.imageId));
   $("export-json").addEventListener("click", exportJson);
