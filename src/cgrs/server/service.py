@@ -84,15 +84,9 @@ class ServiceLimits:
     max_batch: int = 32            # new queries computed together in one model batch
 
 
-@dataclass
-class CandidateSet:
-    """Everything about one (query, k, options) that took model time: its candidates (one row, caption
-    scores set) and how many queries shared the model batch."""
-
-    candidates: Candidates
-    batch: int = 1
-
-
+# Everything about one (query, k, options) that took model time: its candidates (one row, caption scores
+# set) and how many queries shared the model batch.
+CandidateSet = tuple[Candidates, int]
 Options = tuple[tuple[str, Any], ...]  # keyword arguments of Pipeline.candidates beyond (texts, k), hashable
 
 
@@ -225,7 +219,7 @@ class SearchService:
         for (k, options), queries in groups.items():
             try:
                 cand = self.pipeline.candidates(self.gallery, queries, k, **dict(options))
-                results = [CandidateSet(cand.select(slice(q, q + 1)), len(queries)) for q in range(len(queries))]
+                results = [(cand.select(slice(q, q + 1)), len(queries)) for q in range(len(queries))]
                 error = None
             except BaseException as exc:  # noqa: BLE001  handed to every waiting request
                 results, error = None, exc
@@ -259,17 +253,17 @@ class SearchService:
         if answer is not None:
             return answer, True
         started = time.perf_counter()
-        cand, from_cache = self._candidates((query, k, opts))
+        (cand, batch), from_cache = self._candidates((query, k, opts))
         t = time.perf_counter()
-        ranked = rank_candidates(cand.candidates, fusion.alpha, fusion.normalization)
+        ranked = rank_candidates(cand, fusion.alpha, fusion.normalization)
         hits = self.pipeline.results(self.gallery, ranked, [query])[0].hits
         answer = {"query": query, "k": k, "alpha": fusion.alpha, "alpha_note": alpha_note(fusion, self.pipeline.captioner.id)[1],
                   "fusion": ranked.fusion_summary(), "hits": [self.api_hit(hit) for hit in hits],
-                  "timings_ms": dict(cand.candidates.timings_ms) if not from_cache else {}}
+                  "timings_ms": dict(cand.timings_ms) if not from_cache else {}}
         answer["timings_ms"]["fusion"] = (time.perf_counter() - t) * 1e3
         answer["timings_ms"]["total"] = (time.perf_counter() - started) * 1e3
         answer["stage1_cached"] = from_cache
-        answer["batch"] = 0 if from_cache else cand.batch
+        answer["batch"] = 0 if from_cache else batch
         self.answers.put(key, answer)
         return answer, False
 
