@@ -454,7 +454,7 @@ def test_odd_ids_are_served_and_serialised(pipe_and_gallery):
 
 def test_health_names_the_alpha_source_without_a_file_path(pipe_and_gallery, monkeypatch):
     """Issues 18.12 and 19.2: a calibrated alpha is said in plain words; the calibration file's path is not."""
-    from cgrs.fusion.calibration import FusionSettings
+    from cgrs.pipeline import FusionSettings
 
     pipe, gallery = pipe_and_gallery
     calibrated = FusionSettings(1.0, "none", "calibrated: /usr/lib/python3/site-packages/cgrs/assets/calibration.json")
@@ -471,7 +471,7 @@ def test_health_names_the_alpha_source_without_a_file_path(pipe_and_gallery, mon
 
 def test_each_request_alpha_takes_alpha_and_normalisation_from_the_library(pipe_and_gallery, monkeypatch):
     """Issue 20.1: the service fuses with what ``Pipeline.fusion_settings(alpha)`` returns for that alpha."""
-    from cgrs.fusion.calibration import FusionSettings
+    from cgrs.pipeline import FusionSettings
 
     pipe, gallery = pipe_and_gallery
     asked = []

@@ -355,11 +355,11 @@ def test_text_is_shown_literally_and_places_are_plotted(server, browser):
     page.wait_for_selector("body[data-ready='1']")
     hits = [{"image_id": f"x[/b]<b>{i}</b>", "file_name": f"{i}.jpg", "image_url": "/api/images/nosuchimage",
              "coarse_rank": i + 1, "final_rank": i + 1, "coarse_score": 0.5 - i / 100, "caption_score": 0.1 * i,
-             "final_score": 0.0, "rescore": None, "caption": HOSTILE[i % len(HOSTILE)],
+             "final_score": 0.0 if i < 6 else None, "rescore": None, "caption": HOSTILE[i % len(HOSTILE)],
              "lat": [47.0, 47.5, None, 46.5, 47.2][i % 5], "lon": [8.0, 8.5, None, 7.5, 8.2][i % 5],
              "taken_at": "2024-05-01T10:00:00", "platform": "drone"} for i in range(10)]
     answer = {"query": "<script>alert(1)</script>", "like": None, "k": 10, "alpha": 0.3, "cached": False,
-              "fusion": {"normalization": "none", "coarse_input": "coarse_score", "missing_caption_score": -1.0, "top_k": 6},
+              "fusion": {"normalization": "none", "coarse_input": "coarse_score", "missing_caption_score": -1.0},
               "hits": hits, "timings_ms": {"total": 1}}
     page.evaluate("a => { state.answer = a; render(); }", answer)
     cards = page.locator(".card")
@@ -371,7 +371,7 @@ def test_text_is_shown_literally_and_places_are_plotted(server, browser):
         assert texts[hit["image_id"]].splitlines()[0] == hit["caption"].splitlines()[0]
         assert hit["image_id"] in page.inner_text(".grid")
     assert "<script>alert(1)</script>" in page.inner_text("#status")
-    # beyond fusion.top_k (6) the hits keep their coarse order
+    # beyond the re-ranked top_k (6, the hits with a final score) the hits keep their coarse order
     assert _dom_order(page)[6:] == [h["image_id"] for h in hits[6:]]
     # metadata on the cards, places on the plot
     assert "47.00000, 8.00000" in cards.first.inner_text() and "drone" in cards.first.inner_text()

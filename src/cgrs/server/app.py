@@ -38,8 +38,7 @@ from starlette.convertors import Convertor, register_url_convertor
 
 from ..data.dataset import GalleryImage
 from ..errors import CgrsError
-from ..pipeline import GalleryIndex, Pipeline
-from ..pipeline.ranking import Hit
+from ..pipeline import GalleryIndex, Hit, Pipeline
 from .service import PRIVATE_HIT_FIELDS, LRUCache, ProgressFactory, SearchService, ServiceLimits
 
 STATIC = Path(__file__).resolve().parent / "static"

@@ -27,9 +27,7 @@ from urllib.parse import quote
 
 import cachetools
 
-from ..fusion.calibration import FusionSettings
-from ..pipeline import GalleryIndex, Pipeline
-from ..pipeline.ranking import Candidates, Hit, rank_candidates
+from ..pipeline import Candidates, FusionSettings, GalleryIndex, Hit, Pipeline, rank_candidates
 
 ProgressFactory = Callable[[str, int], Callable[[int], None]]
 PRIVATE_HIT_FIELDS = {"path"}  # a hit's fields a client never sees (the server's file path)
@@ -90,17 +88,19 @@ CandidateSet = tuple[Candidates, int]
 Options = tuple[tuple[str, Any], ...]  # keyword arguments of Pipeline.candidates beyond (texts, k), hashable
 
 
-def alpha_note(fusion: FusionSettings, captioner_id: str) -> tuple[str, str]:
+def alpha_note(fusion: FusionSettings, captioner_id: str, requested: bool = False) -> tuple[str, str]:
     """(where the alpha came from, the alpha in plain words), without file paths, e.g. ("calibrated for
     caption transfer", "alpha 1 (calibrated for caption transfer: captions do not change the order)")."""
     source = fusion.source
-    if source.startswith("calibrated"):
+    if requested:
+        label = "set in the request"
+    elif source.startswith("calibrated"):
         label = "calibrated for " + ("caption transfer" if captioner_id.startswith("retrieval:")
                                      else captioner_id.split("?")[0])
-    elif source.startswith("paper default"):
+    elif "paper" in source:
         label = "the paper's default; this captioner is not calibrated"
     else:
-        label = "set in the request" if source == "argument" else "set by --alpha or the config"
+        label = "set by --alpha or the config"
     a = fusion.alpha
     effect = ("captions do not change the order" if a == 1 else "only the captions decide the order" if a == 0
               else f"the image match weighs {a:g}, the caption match {1 - a:g}")
@@ -257,7 +257,7 @@ class SearchService:
         t = time.perf_counter()
         ranked = rank_candidates(cand, fusion.alpha, fusion.normalization)
         hits = self.pipeline.results(self.gallery, ranked, [query])[0].hits
-        answer = {"query": query, "k": k, "alpha": fusion.alpha, "alpha_note": alpha_note(fusion, self.pipeline.captioner.id)[1],
+        answer = {"query": query, "k": k, "alpha": fusion.alpha, "alpha_note": alpha_note(fusion, self.pipeline.captioner.id, alpha is not None)[1],
                   "fusion": ranked.fusion_summary(), "hits": [self.api_hit(hit) for hit in hits],
                   "timings_ms": dict(cand.timings_ms) if not from_cache else {}}
         answer["timings_ms"]["fusion"] = (time.perf_counter() - t) * 1e3

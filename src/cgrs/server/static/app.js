@@ -34,22 +34,23 @@ function normalize(values, how) {
   throw new Error("unknown normalization " + how);
 }
 
-// Hits sorted for the current order and alpha, each with the score it is sorted by. The first
-// fusion.top_k (all, when the answer does not say) are re-ranked; any further hits keep the coarse order.
+// Hits sorted for the current order and alpha, each with the score it is sorted by. The hits with a
+// final score (the pipeline's top_k) are re-ranked; those beyond (final_score null) keep the coarse order.
 function ranked(answer, order, alpha) {
   const hits = answer.hits.slice().sort((a, b) => a.coarse_rank - b.coarse_rank);
   if (order === "coarse") {
     return hits.map((h, i) => ({ ...h, rank: i + 1, shown: h.coarse_score }));
   }
   const fusion = answer.fusion;
-  const head = hits.slice(0, fusion.top_k || hits.length), tail = hits.slice(head.length);
+  const reranked = hits.filter((h) => h.final_score !== null).length;
+  const head = hits.slice(0, reranked), tail = hits.slice(reranked);
   const coarse = normalize(head.map((h) => h[fusion.coarse_input]), fusion.normalization);
   const sem = normalize(head.map((h) => (h.caption_score === null ? fusion.missing_caption_score : h.caption_score)),
                         fusion.normalization);
   const a = f32(alpha), b = f32(1 - alpha);
   const scored = head.map((h, i) => ({ ...h, shown: f32(f32(a * coarse[i]) + f32(b * sem[i])) }));
   scored.sort((x, y) => (y.shown - x.shown) || (x.coarse_rank - y.coarse_rank)); // ties keep the coarse order
-  return [...scored, ...tail.map((h) => ({ ...h, shown: h.final_score }))].map((h, i) => ({ ...h, rank: i + 1 }));
+  return [...scored, ...tail.map((h) => ({ ...h, shown: null }))].map((h, i) => ({ ...h, rank: i + 1 }));
 }
 
 // ---- words -------------------------------------------------------------------------------------
