@@ -533,38 +533,83 @@ def where_model(monkeypatch):
 
 
 def test_filters_example_and_dedupe_reach_the_library(pipe_and_gallery, monkeypatch, where_model):
-    """Issue 22's query parameters become one ``Where`` and the ``like`` / ``dedupe`` arguments of
-    ``Pipeline.candidates`` (recorded here; the filtering itself is the library's)."""
+    """Issue 22's query parameters become one ``Where`` and the ``image`` / ``dedupe`` arguments of
+    ``Pipeline.search``, which runs per alpha (recorded here; the filtering itself is the library's,
+    tests/test_search_filters.py); a plain query still goes through the candidate cache."""
     pipe, gallery = pipe_and_gallery
-    calls, real = [], pipe.candidates
+    calls, real = [], pipe.search
 
-    def candidates(gallery, texts, k=None, **options):
-        calls.append((list(texts), options))
-        return real(gallery, texts, k)
+    def search(gallery, texts, k=None, alpha=None, **options):
+        calls.append((texts, k, alpha, options))
+        return real(gallery, texts or "an example", k, alpha)
 
-    monkeypatch.setattr(pipe, "candidates", candidates)
+    monkeypatch.setattr(pipe, "search", search)
     like = gallery.images[5].image_id
     with _client_over(pipe, gallery, gallery.images) as c:
         params = {"q": "a parking lot", "near": "47.37,8.54", "within": 2, "bbox": "170,-10,-170,10", "after": "2024-05-01",
                   "before": "2024-06-01", "folder": "drone/day1", "platform": "drone", "min_score": 0.1, "dedupe": 0.97}
         r = c.get("/api/search", params=params)
-        assert r.status_code == 200, r.text
-        assert calls[-1] == (["a parking lot"], {"dedupe": 0.97, "where": where_model(
+        assert r.status_code == 200 and r.json()["fusion"] is None, r.text  # the page asks again for another alpha
+        assert calls[-1] == ("a parking lot", 20, None, {"dedupe": 0.97, "where": where_model(
             near=(47.37, 8.54), within_km=2, bbox=(170, -10, -170, 10), after="2024-05-01", before="2024-06-01",
             folder="drone/day1", platform="drone", min_score=0.1)})
         assert c.get("/api/search", params=params).headers["x-cache"] == "hit"
         assert c.get("/api/search", params=dict(params, folder="drone/day2")).headers["x-cache"] == "miss"
-        assert len(calls) == 2
+        c.get("/api/search", params=dict(params, alpha=0.5))
+        assert len(calls) == 3 and calls[-1][2] == 0.5
         r = c.get("/api/search", params={"like": like, "k": 5})
-        assert r.status_code == 200 and r.json()["like"] == like and calls[-1] == ([""], {"like": like})
-        c.get("/api/search", params={"q": "a parking lot"})
-        assert calls[-1] == (["a parking lot"], {})  # no filter: the plain call
+        assert r.status_code == 200 and r.json()["like"] == like and calls[-1] == (None, 5, None, {"image": like})
+        body = c.get("/api/search", params={"q": "a parking lot"}).json()
+        assert len(calls) == 4 and body["fusion"] is not None  # no filter: candidates, re-fused per alpha
         for bad, name in [({"near": "47.3"}, "near"), ({"near": "a,b"}, "near"), ({"platform": "boat"}, "platform"),
                           ({"after": "last week"}, "after"), ({"within": -1}, "within"), ({"like": "nosuchimage"}, "like"),
                           ({"dedupe": 1.5}, "dedupe")]:
             r = c.get("/api/search", params={"q": "x", **bad})
             assert r.status_code == 422 and r.json()["message"].startswith(f"invalid request: {name}: "), (bad, r.text)
         assert c.get("/api/search", params={"folder": "x"}).status_code == 422  # q or like is required
+
+
+def test_filters_and_example_over_a_library_that_has_them(pipe_and_gallery, tmp_path):
+    """With the library's filters (issue 22; skipped before they exist): a folder or box filter returns
+    only the matching images, whatever the query; like=<id> finds that image first; hits carry their
+    place; dedupe says how many near-duplicates it hid."""
+    import inspect
+
+    from PIL import Image
+
+    from cgrs.pipeline import GalleryIndex, Pipeline
+    from cgrs.server import create_app
+
+    if "where" not in inspect.signature(Pipeline.search).parameters:
+        pytest.skip("this library has no search filters yet")
+    from fastapi.testclient import TestClient
+
+    from cgrs.data import open_dataset
+
+    pipe, gallery = pipe_and_gallery
+    root = tmp_path / "g"
+    for i, image in enumerate(gallery.images):
+        folder = root / ("site-a" if i < 6 else "rest")
+        folder.mkdir(parents=True, exist_ok=True)
+        exif = Image.Exif()
+        if i < 6:  # 47.0..47.005 N, 8.5 E
+            exif.get_ifd(0x8825).update({1: "N", 2: (47.0, 0.0, i * 3.0), 3: "E", 4: (8.0, 30.0, 0.0)})
+        Image.open(image.path).convert("RGB").save(folder / f"{image.image_id}.jpg", exif=exif, quality=95)
+    (root / "rest" / "copy.jpg").write_bytes((root / "rest" / f"{gallery.images[10].image_id}.jpg").read_bytes())
+    dataset = open_dataset(root)
+    built = pipe.build_index(dataset.images, root=dataset.root)
+    site = {image.image_id for image in dataset.images if image.path.parent.name == "site-a"}
+    with TestClient(create_app(pipe, GalleryIndex(built.images, built.vectors, built.index, built.metas, built.root),
+                               warm_up=False)) as c:
+        for params in ({"folder": "site-a"}, {"bbox": "8.4,46.9,8.6,47.1"}, {"near": "47.0,8.5", "within": 2}):
+            hits = c.get("/api/search", params={"q": "a harbor with boats", "k": 10, **params}).json()["hits"]
+            assert {h["image_id"] for h in hits} == site, params
+            assert all(h["lat"] == pytest.approx(47.0, abs=0.01) and h["lon"] == pytest.approx(8.5) for h in hits)
+        example = sorted(site)[2]
+        hits = c.get("/api/search", params={"like": example, "k": 3}).json()["hits"]
+        assert hits[0]["image_id"] == example and "path" not in hits[0]
+        answer = c.get("/api/search", params={"q": "a harbor with boats", "k": 25, "dedupe": 0.9999}).json()
+        assert answer["hidden"] >= 1 and len({h["image_id"] for h in answer["hits"]} & {"rest/copy", f"rest/{gallery.images[10].image_id}"}) == 1
 
 
 # -- HEAD answers like GET, without a body -----------------------------------------------------------

@@ -70,8 +70,11 @@ class SearchResponse(BaseModel):
     k: int
     alpha: float
     alpha_note: str = Field(description="the alpha and where it came from, in plain words")
-    fusion: dict[str, Any] = Field(description="how final_score was made: normalization (none | minmax | zscore, "
-                                   "per query over the candidates), coarse_input, missing_caption_score, formula")
+    fusion: Optional[dict[str, Any]] = Field(description="how final_score was made, to re-sort for another alpha: "
+                                             "normalization (none | minmax | zscore, per query over the candidates), "
+                                             "coarse_input, missing_caption_score, formula; null for a filtered or "
+                                             "example search (ask again with the new alpha)")
+    hidden: int = Field(0, description="near-duplicates hidden (dedupe)")
     hits: list[HitModel]
     like: Optional[str] = Field(None, description="the example image's id, when the search was by example")
     cached: bool = Field(description="this exact (query, k, alpha) was answered before")
@@ -167,7 +170,7 @@ def create_app(pipeline: Pipeline, gallery: GalleryIndex, *, limits: ServiceLimi
             raise reject("like", "not a gallery image id")
         options = search_options(dict(near=near and near.split(","), within_km=within, bbox=bbox and bbox.split(","),
                                       after=after, before=before, folder=folder, platform=platform, min_score=min_score),
-                                 like=like, dedupe=dedupe)
+                                 image=like, dedupe=dedupe)
         answer = service.lookup(q or "", k, alpha, **options)  # a cache hit is answered on the event loop
         cached = answer is not None
         if answer is None:  # models run in the thread pool, one computation at a time
@@ -248,8 +251,8 @@ WHERE_PARAMS = {"within_km": "within"}  # a field of cgrs.data.filters.Where -> 
 
 
 def search_options(where: dict[str, Any], **options: Any) -> dict[str, Any]:
-    """Keyword arguments of ``Pipeline.candidates`` for a request: ``where`` (a ``Where`` when a filter
-    is given; its errors are a 422 naming the query parameter) and the options given."""
+    """Keyword arguments of ``Pipeline.search`` for a request: ``where`` (a ``Where`` when a filter is
+    given; its errors are a 422 naming the query parameter) and the options given."""
     out = {name: value for name, value in options.items() if value is not None}
     given = {name: value for name, value in where.items() if value is not None}
     if given:

@@ -92,7 +92,9 @@ def alpha_note(fusion: FusionSettings, captioner_id: str, requested: bool = Fals
     """(where the alpha came from, the alpha in plain words), without file paths, e.g. ("calibrated for
     caption transfer", "alpha 1 (calibrated for caption transfer: captions do not change the order)")."""
     source = fusion.source
-    if requested:
+    if "example" in source:  # an example image alone: nothing to compare captions with
+        label = source
+    elif requested:
         label = "set in the request"
     elif source.startswith("calibrated"):
         label = "calibrated for " + ("caption transfer" if captioner_id.startswith("retrieval:")
@@ -218,8 +220,13 @@ class SearchService:
             groups.setdefault((k, options), []).append(query)
         for (k, options), queries in groups.items():
             try:
-                cand = self.pipeline.candidates(self.gallery, queries, k, **dict(options))
-                results = [(cand.select(slice(q, q + 1)), len(queries)) for q in range(len(queries))]
+                if options:  # the library's whole search, one query at a time (see ``search``)
+                    kw = dict(options)
+                    alpha = kw.pop("alpha")
+                    results = [(self.pipeline.search(self.gallery, q or None, k, alpha, **kw)[0], 1) for q in queries]
+                else:
+                    cand = self.pipeline.candidates(self.gallery, queries, k)
+                    results = [(cand.select(slice(q, q + 1)), len(queries)) for q in range(len(queries))]
                 error = None
             except BaseException as exc:  # noqa: BLE001  handed to every waiting request
                 results, error = None, exc
@@ -246,20 +253,27 @@ class SearchService:
     def search(self, query: str, k: int | None = None, alpha: float | None = None,
                **options: Any) -> tuple[dict[str, Any], bool]:
         """The ranked answer and whether it was a cache hit. Parameters are assumed validated (the API
-        does it); ``options`` go to ``Pipeline.candidates``."""
+        does it). A plain query's candidates are cached and re-fused for any alpha; with ``options``
+        (``where``, ``image``, ``dedupe`` of ``Pipeline.search``) the library's whole search runs per
+        alpha (its ``min_score`` and ``dedupe`` act on fused scores) and the answer has no ``fusion``
+        block to re-sort by."""
         key = self.key(query, k, alpha, options)
         query, k, opts, fusion = key
         answer = self.answers.peek(key)
         if answer is not None:
             return answer, True
         started = time.perf_counter()
-        (cand, batch), from_cache = self._candidates((query, k, opts))
+        (cand, batch), from_cache = self._candidates((query, k, opts + (("alpha", alpha),) if opts else opts))
         t = time.perf_counter()
-        ranked = rank_candidates(cand, fusion.alpha, fusion.normalization)
-        hits = self.pipeline.results(self.gallery, ranked, [query])[0].hits
+        if opts:
+            result, summary = cand, None
+            fusion = getattr(result, "fusion", None) or fusion
+        else:
+            ranked = rank_candidates(cand, fusion.alpha, fusion.normalization)
+            result, summary = self.pipeline.results(self.gallery, ranked, [query])[0], ranked.fusion_summary()
         answer = {"query": query, "k": k, "alpha": fusion.alpha, "alpha_note": alpha_note(fusion, self.pipeline.captioner.id, alpha is not None)[1],
-                  "fusion": ranked.fusion_summary(), "hits": [self.api_hit(hit) for hit in hits],
-                  "timings_ms": dict(cand.timings_ms) if not from_cache else {}}
+                  "fusion": summary, "hits": [self.api_hit(hit) for hit in result.hits], "hidden": getattr(result, "hidden", 0),
+                  "timings_ms": dict(getattr(cand, "timings_ms", {})) if not from_cache else {}}
         answer["timings_ms"]["fusion"] = (time.perf_counter() - t) * 1e3
         answer["timings_ms"]["total"] = (time.perf_counter() - started) * 1e3
         answer["stage1_cached"] = from_cache

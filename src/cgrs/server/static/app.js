@@ -36,12 +36,14 @@ function normalize(values, how) {
 
 // Hits sorted for the current order and alpha, each with the score it is sorted by. The hits with a
 // final score (the pipeline's top_k) are re-ranked; those beyond (final_score null) keep the coarse order.
+// An answer without a fusion block (filters, an example image) is shown in the server's order.
 function ranked(answer, order, alpha) {
   const hits = answer.hits.slice().sort((a, b) => a.coarse_rank - b.coarse_rank);
   if (order === "coarse") {
     return hits.map((h, i) => ({ ...h, rank: i + 1, shown: h.coarse_score }));
   }
   const fusion = answer.fusion;
+  if (!fusion) return answer.hits.map((h, i) => ({ ...h, rank: i + 1, shown: h.final_score }));
   const reranked = hits.filter((h) => h.final_score !== null).length;
   const head = hits.slice(0, reranked), tail = hits.slice(reranked);
   const coarse = normalize(head.map((h) => h[fusion.coarse_input]), fusion.normalization);
@@ -389,6 +391,7 @@ async function init() {
   $("filter-form").addEventListener("change", () => { if (searchable()) search(); });
   $("filter-form").addEventListener("submit", (ev) => { ev.preventDefault(); if (searchable()) search(); });
   $("alpha").addEventListener("input", (ev) => { setAlpha(ev.target.value); render(); saveUrl(); });
+  $("alpha").addEventListener("change", () => { if (state.answer && !state.answer.fusion) search(); }); // the server re-ranks
   for (const radio of document.querySelectorAll("input[name=order]")) {
     radio.addEventListener("change", (ev) => { state.order = ev.target.value; render(); saveUrl(); });
   }
