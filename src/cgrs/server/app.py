@@ -158,7 +158,7 @@ def create_app(pipeline: Pipeline, gallery: GalleryIndex, *, limits: ServiceLimi
         before: Annotated[Optional[str], Query(description="ISO date: taken before it")] = None,
         folder: Annotated[Optional[str], Query(max_length=1000, description="only images under this sub-folder of the gallery")] = None,
         platform: Annotated[Optional[str], Query(description="drone | satellite | ground")] = None,
-        min_score: Annotated[Optional[float], Query(allow_inf_nan=False, description="only images whose stage-1 score is at least this")] = None,
+        min_score: Annotated[Optional[float], Query(allow_inf_nan=False, description="a cut-off on the fused score (the stage-1 score beyond the re-ranked top_k)")] = None,
         like: Annotated[Optional[str], Query(max_length=1000, description="a gallery image id: search by that image")] = None,
         dedupe: Annotated[Optional[float], Query(gt=0, le=1, description="hide hits within this cosine of a better hit")] = None,
     ) -> Response:
