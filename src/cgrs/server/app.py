@@ -4,54 +4,79 @@
 the index are loaded once, before the first request). Endpoints:
 
 - ``GET /api/search?q=&k=&alpha=``: the top-k ranked by the fused score, with every score that
-  placed each image and the fusion's inputs, so a client can re-sort for another alpha itself;
+  placed each image and the fusion's inputs, so a client can re-sort for another alpha itself; each
+  hit names its image by URL (``image_url``), never by the server's file path;
 - ``GET /api/images/{image_id}`` (``?size=`` for a JPEG thumbnail): only images of the gallery,
-  looked up by id in the gallery's id map; no part of the request path is ever joined to a file path;
-- ``GET /api/health``; ``GET /openapi.json`` and ``/docs``; ``GET /`` the page (``static/``).
+  looked up by id in the gallery's id map (no part of the request path is ever joined to a file path),
+  and only while the file still resolves inside the gallery root and holds the indexed content;
+- ``GET /api/health``; ``GET /openapi.json`` and ``/docs`` (Swagger UI served from the
+  ``swagger-ui-py`` package, no CDN); ``GET /`` the page (``static/``).
+
+A failure answers a generic 500: what failed (a model error may name a URL) goes to the server log only.
 
 HEAD on each of them answers like GET without the body (``HeadAsGet``).
 """
 
 # No ``from __future__ import annotations``: FastAPI must see the endpoint annotations, which use locals.
+import hashlib
+import importlib.util
 import io
 import json
+import logging
+import os
 from pathlib import Path
 from typing import Annotated, Any, Optional
 
 from fastapi import FastAPI, Query, Request
 from fastapi.exceptions import RequestValidationError
+from fastapi.openapi.docs import get_swagger_ui_html
 from fastapi.responses import FileResponse, JSONResponse, Response
 from fastapi.staticfiles import StaticFiles
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, Field, ValidationError, create_model
 from starlette.concurrency import run_in_threadpool
+from starlette.convertors import Convertor, register_url_convertor
 
-from ..errors import CgrsError, ImageLoadError
-from ..pipeline import GalleryIndex, Pipeline
-from ..pipeline.ranking import Hit
-from .service import LRUCache, ProgressFactory, SearchService, ServiceLimits
+from ..data.dataset import GalleryImage
+from ..errors import CgrsError
+from ..pipeline import GalleryIndex, Hit, Pipeline
+from .service import PRIVATE_HIT_FIELDS, LRUCache, ProgressFactory, SearchService, ServiceLimits
 
 STATIC = Path(__file__).resolve().parent / "static"
 WEB_IMAGE_TYPES = {".jpg": "image/jpeg", ".jpeg": "image/jpeg", ".png": "image/png", ".webp": "image/webp",
                    ".gif": "image/gif"}
+FAILED = {"message": "the server could not answer this request; the server log says why"}
+log = logging.getLogger("cgrs.server")
 
+
+class AnyText(Convertor):
+    """A path parameter matching any text, new lines included (Starlette's ``path`` stops at one)."""
+
+    regex = "(?s:.*)"
+    convert = to_string = staticmethod(str)
+
+
+register_url_convertor("anytext", AnyText())
 
 # -- response models (for the OpenAPI spec) ---------------------------------------------------------
-HitModel = Hit  # one definition of a hit: the ranking core's (cgrs.pipeline.ranking.Hit)
-
-
-class FusionModel(BaseModel):
-    normalization: str = Field(description="none | minmax | zscore, applied per query over the k candidates")
-    coarse_input: str = Field(description="which hit field fusion uses as the coarse score: coarse_score or rescore")
-    missing_caption_score: float = Field(description="the caption score fusion uses for an image without a caption")
-    formula: str
+# One definition of a hit, the ranking core's (cgrs.pipeline.ranking.Hit), less the server-side fields.
+HitModel = create_model("ApiHit", **{name: (f.annotation, f) for name, f in Hit.model_fields.items()
+                                     if name not in PRIVATE_HIT_FIELDS},
+                        image_url=(str, Field(description="the image, relative to the server (?size=N: a thumbnail)")),
+                        file_name=(str, Field(description="the image's file name, without its folder")))
 
 
 class SearchResponse(BaseModel):
     query: str
     k: int
     alpha: float
-    fusion: FusionModel
-    hits: list[Hit]
+    alpha_note: str = Field(description="the alpha and where it came from, in plain words")
+    fusion: Optional[dict[str, Any]] = Field(description="how final_score was made, to re-sort for another alpha: "
+                                             "normalization (none | minmax | zscore, per query over the candidates), "
+                                             "coarse_input, missing_caption_score, formula; null for a filtered or "
+                                             "example search (ask again with the new alpha)")
+    hidden: int = Field(0, description="near-duplicates hidden (dedupe)")
+    hits: list[HitModel]
+    like: Optional[str] = Field(None, description="the example image's id, when the search was by example")
     cached: bool = Field(description="this exact (query, k, alpha) was answered before")
     stage1_cached: bool = Field(description="stage 1 and caption scores came from the candidate cache (or from "
                                             "another request for the same query computing them at the same time)")
@@ -66,33 +91,23 @@ class HealthResponse(BaseModel):
     rescorer: Optional[str]
     captioner: str
     text_encoder: str
-    top_k: int
+    k: int = Field(description="the default number of results")
+    top_k: int = Field(description="how many candidates the pipeline re-ranks by caption")
     max_k: int
     alpha: float
     alpha_source: str = Field(description="where the default alpha came from: flag or config, calibration, paper default")
+    alpha_note: str = Field(description="the default alpha and its source in plain words")
     normalization: str
     max_query_chars: int
     cache: dict[str, Any]
 
 
-def _validation_message(errors: list[dict]) -> str:
-    parts = []
-    for error in errors:
-        loc = error.get("loc", ())
-        name = loc[-1] if loc else "request"
-        parts.append(f"{name}: {error.get('msg', 'invalid value')}")
-    return "invalid request: " + "; ".join(parts)
-
-
-def _clean(errors: list[dict]) -> list[dict]:
-    """Validation errors without the (possibly 10 kB) offending input echoed back."""
-    out = []
-    for error in errors:
-        item = {k: v for k, v in error.items() if k in ("loc", "msg", "type")}
-        if "ctx" in error:
-            item["ctx"] = {k: v if isinstance(v, (int, float, str, bool)) else str(v) for k, v in error["ctx"].items()}
-        out.append(item)
-    return out
+def _invalid_body(errors: list[dict]) -> dict:
+    """A 422 body: a message naming each parameter, and the errors without the (possibly 10 kB) input echoed."""
+    plain = (lambda ctx: {k: v if isinstance(v, (int, float, str, bool)) else str(v) for k, v in ctx.items()})
+    detail = [{k: plain(v) if k == "ctx" else v for k, v in e.items() if k in ("loc", "msg", "type", "ctx")} for e in errors]
+    return {"message": "invalid request: " + "; ".join(f"{(e.get('loc') or ['request'])[-1]}: {e.get('msg', 'invalid value')}"
+                                                      for e in errors), "detail": detail}
 
 
 def create_app(pipeline: Pipeline, gallery: GalleryIndex, *, limits: ServiceLimits | None = None,
@@ -111,19 +126,21 @@ def create_app(pipeline: Pipeline, gallery: GalleryIndex, *, limits: ServiceLimi
     lim = service.limits
     thumbnails: LRUCache[bytes] = LRUCache(thumbnail_cache)
 
-    app = FastAPI(title=f"{title} search API", version="1",
+    app = FastAPI(title=f"{title} search API", version="1", docs_url=None, redoc_url=None,
                   description="Caption-guided text-to-image retrieval over one gallery: stage-1 dual-encoder "
                               "search, then the top-k re-ranked by caption similarity.")
     app.state.service = service
 
     @app.exception_handler(RequestValidationError)
     async def _invalid(_request: Request, exc: RequestValidationError) -> JSONResponse:
-        errors = list(exc.errors())
-        return JSONResponse(status_code=422, content={"message": _validation_message(errors), "detail": _clean(errors)})
+        return JSONResponse(status_code=422, content=_invalid_body(list(exc.errors())))
 
-    @app.exception_handler(CgrsError)
-    async def _failed(_request: Request, exc: CgrsError) -> JSONResponse:
-        return JSONResponse(status_code=500, content={"message": str(exc), "detail": type(exc).__name__})
+    @app.exception_handler(Exception)
+    async def _failed(request: Request, exc: Exception) -> JSONResponse:
+        log.error("%s %s failed: %s: %s", request.method, request.url.path, type(exc).__name__, exc, exc_info=exc)
+        return JSONResponse(status_code=500, content=FAILED)
+
+    app.add_exception_handler(CgrsError, _failed)  # answered here; any other exception is re-raised to the log
 
     def reject(name: str, message: str) -> RequestValidationError:
         return RequestValidationError([{"loc": ("query", name), "msg": message, "type": "value_error"}])
@@ -131,43 +148,57 @@ def create_app(pipeline: Pipeline, gallery: GalleryIndex, *, limits: ServiceLimi
     @app.get("/api/search", response_model=SearchResponse, tags=["search"],
              responses={422: {"description": "a parameter outside its bounds (the message names it)"}})
     async def search(
-        q: Annotated[str, Query(min_length=1, max_length=lim.max_query_chars, description="the query text")],
-        k: Annotated[Optional[int], Query(ge=1, le=service.max_k, description=f"candidates re-ranked (default {service.default_k})")] = None,
+        q: Annotated[Optional[str], Query(min_length=1, max_length=lim.max_query_chars, description="the query text (q, like, or both)")] = None,
+        k: Annotated[Optional[int], Query(ge=1, le=service.max_k, description=f"how many results (default {service.default_k})")] = None,
         alpha: Annotated[Optional[float], Query(ge=0.0, le=1.0, allow_inf_nan=False, description=f"weight of the coarse score (default {service.fusion.alpha})")] = None,
+        near: Annotated[Optional[str], Query(description="LAT,LON: with within, only images taken within that many km")] = None,
+        within: Annotated[Optional[float], Query(gt=0, allow_inf_nan=False, description="km around near")] = None,
+        bbox: Annotated[Optional[str], Query(description="MIN_LON,MIN_LAT,MAX_LON,MAX_LAT (min_lon > max_lon: across the antimeridian)")] = None,
+        after: Annotated[Optional[str], Query(description="ISO date: taken on or after it")] = None,
+        before: Annotated[Optional[str], Query(description="ISO date: taken before it")] = None,
+        folder: Annotated[Optional[str], Query(max_length=1000, description="only images under this sub-folder of the gallery")] = None,
+        platform: Annotated[Optional[str], Query(description="drone | satellite | ground")] = None,
+        min_score: Annotated[Optional[float], Query(allow_inf_nan=False, description="a cut-off on the fused score (the stage-1 score beyond the re-ranked top_k)")] = None,
+        like: Annotated[Optional[str], Query(max_length=1000, description="a gallery image id: search by that image")] = None,
+        dedupe: Annotated[Optional[float], Query(gt=0, le=1, description="hide hits within this cosine of a better hit")] = None,
     ) -> Response:
-        """The top-k of the query, ranked by the fused score (``hits`` in final order)."""
-        if not q.strip():
-            raise reject("q", "String should contain at least one non-space character")
-        answer = service.lookup(q, k, alpha)  # a cache hit is answered on the event loop
+        """The top-k of the query, ranked by the fused score (``hits`` in final order); filters restrict
+        the gallery before the top-k is taken."""
+        if not (q or "").strip() and like is None:
+            raise reject("q", "Field required: a query text with at least one non-space character, or like=<image id>")
+        if like is not None and like not in gallery.row_of:
+            raise reject("like", "not a gallery image id")
+        options = search_options(dict(near=near and near.split(","), within_km=within, bbox=bbox and bbox.split(","),
+                                      after=after, before=before, folder=folder, platform=platform, min_score=min_score),
+                                 image=like, dedupe=dedupe)
+        answer = service.lookup(q or "", k, alpha, **options)  # a cache hit is answered on the event loop
         cached = answer is not None
         if answer is None:  # models run in the thread pool, one computation at a time
-            answer, cached = await run_in_threadpool(service.search, q, k, alpha)
-        body = dict(answer, cached=cached)
-        return Response(json.dumps(body, ensure_ascii=False), media_type="application/json",
+            answer, cached = await run_in_threadpool(service.search, q or "", k, alpha, **options)
+        body = dict(answer, like=like, cached=cached)
+        return Response(json.dumps(body), media_type="application/json",  # ASCII: any id serialises
                         headers={"X-Cache": "hit" if cached else "miss"})
 
-    @app.get("/api/images/{image_id:path}", tags=["images"],
+    root = gallery_root(gallery.images)
+
+    @app.get("/api/images/{image_id:anytext}", tags=["images"],
              responses={200: {"content": {"image/jpeg": {}, "image/png": {}}}, 404: {"description": "not a gallery image"}})
     def image(image_id: str,
               size: Annotated[Optional[int], Query(ge=16, le=1024, description="longest side of a JPEG thumbnail")] = None) -> Response:
         """A gallery image by id (the original file, or a thumbnail with ``size``)."""
         row = gallery.row_of.get(image_id)
-        if row is None:
-            return JSONResponse(status_code=404, content={"message": f"no gallery image with id {image_id[:200]!r}"})
-        path = gallery.images[row].path
-        web_type = WEB_IMAGE_TYPES.get(path.suffix.lower())
+        image = gallery.images[row] if row is not None else None
         headers = {"Cache-Control": "public, max-age=3600", "X-Content-Type-Options": "nosniff"}
-        unreadable = JSONResponse(status_code=500, content={"message": f"gallery image {image_id!r} cannot be read on the server"})
-        if size is None and web_type:
-            return FileResponse(path, media_type=web_type, headers=headers) if path.is_file() else unreadable
-        key = (row, size)
-        data = thumbnails.get(key)
+        data = thumbnails.get((row, size)) if image else None
         if data is None:
-            try:
-                data = _jpeg(path, size)
-            except ImageLoadError:  # its message names the server's file path: not for the client
-                return unreadable
-            thumbnails.put(key, data)
+            data = indexed_bytes(image, root) if image else None
+            if data is None:  # not an id, or its file changed since indexing: nothing about the file is said
+                return JSONResponse(status_code=404, content={"message": f"no gallery image with id {image_id[:200]!r}"})
+            web_type = WEB_IMAGE_TYPES.get(image.path.suffix.lower())
+            if size is None and web_type:
+                return Response(data, media_type=web_type, headers=headers)
+            data = _jpeg(data, size)  # an ImageLoadError is a generic 500 (its message names the file)
+            thumbnails.put((row, size), data)
         return Response(data, media_type="image/jpeg", headers=headers)
 
     @app.get("/api/health", response_model=HealthResponse, tags=["service"])
@@ -180,6 +211,16 @@ def create_app(pipeline: Pipeline, gallery: GalleryIndex, *, limits: ServiceLimi
         return FileResponse(STATIC / "index.html", media_type="text/html", headers={"Cache-Control": "no-cache"})
 
     app.mount("/static", StaticFiles(directory=STATIC), name="static")
+    swagger = importlib.util.find_spec("swagger_ui")  # swagger-ui-py: the Swagger UI files, no CDN
+    if swagger is not None and swagger.origin:
+        app.mount("/docs-assets", StaticFiles(directory=Path(swagger.origin).parent / "static"), name="docs-assets")
+
+        @app.get("/docs", include_in_schema=False)
+        def docs() -> Response:
+            return get_swagger_ui_html(openapi_url=app.openapi_url, title=app.title, swagger_favicon_url="data:,",
+                                       swagger_js_url="/docs-assets/swagger-ui-bundle.js",
+                                       swagger_css_url="/docs-assets/swagger-ui.css",
+                                       swagger_ui_parameters={"validatorUrl": None})
     app.add_middleware(HeadAsGet)
     return app
 
@@ -206,11 +247,49 @@ class HeadAsGet:
         await self.app(dict(scope, method="GET"), receive, headers_only)
 
 
-def _jpeg(path: Path, size: int | None) -> bytes:
+WHERE_PARAMS = {"within_km": "within"}  # a field of cgrs.data.filters.Where -> its query parameter, where they differ
+
+
+def search_options(where: dict[str, Any], **options: Any) -> dict[str, Any]:
+    """Keyword arguments of ``Pipeline.search`` for a request: ``where`` (a ``Where`` when a filter is
+    given; its errors are a 422 naming the query parameter) and the options given."""
+    out = {name: value for name, value in options.items() if value is not None}
+    given = {name: value for name, value in where.items() if value is not None}
+    if given:
+        from ..data.filters import Where
+
+        try:
+            out["where"] = Where(**given)
+        except ValidationError as exc:
+            raise RequestValidationError([{**e, "loc": ("query", WHERE_PARAMS.get(e["loc"][0], e["loc"][0]) if e["loc"] else "where")}
+                                          for e in exc.errors()]) from None
+    return out
+
+
+def gallery_root(images: list[GalleryImage]) -> Path:
+    """The folder holding every gallery file, symlinks resolved, recorded at start-up with each file's
+    content hash (its key: computed once, when the gallery was indexed)."""
+    for image in images:
+        _ = image.key
+    return Path(os.path.commonpath([os.path.dirname(os.path.realpath(image.path)) for image in images] or ["/"]))
+
+
+def indexed_bytes(image: GalleryImage, root: Path) -> bytes | None:
+    """The image file's bytes while it resolves inside ``root`` and holds the content that was indexed
+    (its content hash is the image's key), else None. The bytes checked are the bytes served."""
+    try:
+        path = image.path.resolve(strict=True)
+        data = path.read_bytes() if path.is_relative_to(root) else None
+    except OSError:
+        return None
+    return data if data is not None and hashlib.sha256(data).hexdigest() == image.key else None
+
+
+def _jpeg(data: bytes, size: int | None) -> bytes:
     """The image as JPEG bytes, its longest side at most ``size``."""
     from ..data.images import load_image
 
-    image = load_image(path).convert("RGB")
+    image = load_image(io.BytesIO(data)).convert("RGB")
     if size:
         image.thumbnail((size, size))
     buffer = io.BytesIO()
