@@ -50,7 +50,7 @@ def test_piped_output_keeps_every_column_whole(gallery):
                            str(cache), "-k", "3"], capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
     assert LONG.strip() in proc.stdout          # the whole first line of the caption, not cut at 80 columns
-    assert "alpha 1 (calibrated for retrieval: captions do not change the order)" in proc.stdout
+    assert "alpha 1 (calibrated for caption transfer: captions do not change the order)" in proc.stdout
 
 
 def test_json_names_each_file_and_the_alpha(gallery):

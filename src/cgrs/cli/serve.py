@@ -45,7 +45,8 @@ def serve(flags: dict, data: dict,
     dataset = load_dataset(data)
     limits = ServiceLimits(max_k=max_k, max_query_chars=max_query_chars)
     with progress_bars() as bars:
-        gallery = pipe.build_index(dataset.images, bars("embed gallery", pipe.pending_embeddings(dataset.images)))
+        gallery = pipe.build_index(dataset.images, bars("embed gallery", pipe.pending_embeddings(dataset.images)),
+                                   root=dataset.root)
         web = create_app(pipe, gallery, limits=limits, caption_gallery=caption_gallery, progress=bars,
                          title=f"cgrs: {dataset.name}")
     shown = f"[{host}]" if ":" in host else host

@@ -86,7 +86,7 @@ class FusionSettings:
     file: str | None = None  # the calibration file, when calibrated
 
     def describe(self) -> str:
-        """``alpha 1 (calibrated for retrieval: captions do not change the order), normalisation 'none'``."""
+        """``alpha 1 (calibrated for caption transfer: captions do not change the order), normalisation 'none'``."""
         inert = ": captions do not change the order" if self.alpha == 1 else ""
         return f"alpha {self.alpha:g} ({self.source}{inert}), coarse normalisation {self.normalization!r}"
 

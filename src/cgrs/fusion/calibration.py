@@ -280,7 +280,7 @@ def resolve_fusion(config, captioner, encoder, text_encoder_id: str, alpha: floa
     for path in calibration_files(config, captioner):
         for entry in load_calibrations(path):
             if entry["key"] == key:
-                name = key["captioner"].split("@")[0].split(":")[0]
+                name = "caption transfer" if key["captioner"].startswith("retrieval:") else key["captioner"].split("?")[0]
                 if config.normalization == "auto":
                     return FusionSettings(float(entry["alpha"]), str(entry["normalization"]), f"calibrated for {name}", str(path))
                 best = entry.get("by_normalization", {}).get(config.normalization)

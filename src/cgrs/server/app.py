@@ -38,6 +38,7 @@ from starlette.convertors import Convertor, register_url_convertor
 
 from ..data.dataset import GalleryImage
 from ..errors import CgrsError
+from ..io import redact
 from ..pipeline import GalleryIndex, Hit, Pipeline
 from .service import PRIVATE_HIT_FIELDS, LRUCache, ProgressFactory, SearchService, ServiceLimits
 
@@ -137,7 +138,7 @@ def create_app(pipeline: Pipeline, gallery: GalleryIndex, *, limits: ServiceLimi
 
     @app.exception_handler(Exception)
     async def _failed(request: Request, exc: Exception) -> JSONResponse:
-        log.error("%s %s failed: %s: %s", request.method, request.url.path, type(exc).__name__, exc, exc_info=exc)
+        log.error("%s %s failed: %s: %s", request.method, request.url.path, type(exc).__name__, redact(str(exc)))
         return JSONResponse(status_code=500, content=FAILED)
 
     app.add_exception_handler(CgrsError, _failed)  # answered here; any other exception is re-raised to the log

@@ -88,21 +88,10 @@ CandidateSet = tuple[Candidates, int]
 Options = tuple[tuple[str, Any], ...]  # keyword arguments of Pipeline.candidates beyond (texts, k), hashable
 
 
-def alpha_note(fusion: FusionSettings, captioner_id: str, requested: bool = False) -> tuple[str, str]:
+def alpha_note(fusion: FusionSettings, requested: bool = False) -> tuple[str, str]:
     """(where the alpha came from, the alpha in plain words), without file paths, e.g. ("calibrated for
     caption transfer", "alpha 1 (calibrated for caption transfer: captions do not change the order)")."""
-    source = fusion.source
-    if "example" in source:  # an example image alone: nothing to compare captions with
-        label = source
-    elif requested:
-        label = "set in the request"
-    elif source.startswith("calibrated"):
-        label = "calibrated for " + ("caption transfer" if captioner_id.startswith("retrieval:")
-                                     else captioner_id.split("?")[0])
-    elif "paper" in source:
-        label = "the paper's default; this captioner is not calibrated"
-    else:
-        label = "set by --alpha or the config"
+    label = "set in the request" if requested and "example" not in fusion.source else fusion.source
     a = fusion.alpha
     effect = ("captions do not change the order" if a == 1 else "only the captions decide the order" if a == 0
               else f"the image match weighs {a:g}, the caption match {1 - a:g}")
@@ -167,7 +156,7 @@ class SearchService:
 
     def describe(self) -> dict[str, Any]:
         pipe, cfg = self.pipeline, self.config
-        source, note = alpha_note(self.fusion, pipe.captioner.id)
+        source, note = alpha_note(self.fusion)
         return {
             "images": len(self.gallery),
             "encoder": pipe.encoder.id,
@@ -271,7 +260,7 @@ class SearchService:
         else:
             ranked = rank_candidates(cand, fusion.alpha, fusion.normalization)
             result, summary = self.pipeline.results(self.gallery, ranked, [query])[0], ranked.fusion_summary()
-        answer = {"query": query, "k": k, "alpha": fusion.alpha, "alpha_note": alpha_note(fusion, self.pipeline.captioner.id, alpha is not None)[1],
+        answer = {"query": query, "k": k, "alpha": fusion.alpha, "alpha_note": alpha_note(fusion, alpha is not None)[1],
                   "fusion": summary, "hits": [self.api_hit(hit) for hit in result.hits], "hidden": getattr(result, "hidden", 0),
                   "timings_ms": dict(getattr(cand, "timings_ms", {})) if not from_cache else {}}
         answer["timings_ms"]["fusion"] = (time.perf_counter() - t) * 1e3
