@@ -68,6 +68,49 @@ def test_library_cli_and_http_api_rank_alike(small_gallery, tmp_path):
     assert any(h.coarse_rank != h.final_rank for hits in library for h in hits)
 
 
+def _calibrate(retriever, alpha: float, normalization: str) -> None:
+    """Write a calibration of the retriever's triple into its cache folder, choosing ``normalization``."""
+    from cgrs.fusion.calibration import CALIBRATION_FILE, calibration_key, write_calibration
+    from test_calibration import _result
+
+    pipe = retriever.pipeline
+    key = calibration_key(pipe.config, pipe.captioner, pipe.encoder, pipe.text_encoder.id)
+    by_norm = {"none": {"alpha": 0.9, "objective": 50.0}, normalization: {"alpha": alpha, "objective": 51.0}}
+    write_calibration(_result(key, alpha, normalization, by_norm), pipe.config.cache_dir / CALIBRATION_FILE)
+
+
+@pytest.mark.slow
+def test_a_calibrated_zscore_and_an_explicit_alpha_rank_alike_everywhere(small_gallery, tmp_path):
+    """Issue 20.1's drift: a calibration that picks z-score is used with its own alpha, and an explicit
+    alpha comes with the configured normalisation, in the library, the CLI and the HTTP API alike."""
+    pytest.importorskip("fastapi")
+    from fastapi.testclient import TestClient
+
+    from cgrs.server.app import create_app
+
+    texts, cache = _texts(small_gallery, 6), tmp_path / "cache"
+    with Retriever(cache_dir=cache, top_k=K) as retriever:
+        retriever.index(small_gallery, progress=False)
+        _calibrate(retriever, 0.6, "zscore")
+        for alpha, expected in ((None, (0.6, "zscore")), (0.5, (0.5, "none"))):
+            library = retriever.search(texts, k=K, alpha=alpha)
+            assert (library[0].fusion.alpha, library[0].fusion.normalization) == expected
+            ranked = retriever.rank(texts, k=K, alpha=alpha)
+            assert (ranked.alpha, ranked.normalization) == expected
+            with TestClient(create_app(retriever.pipeline, retriever.gallery)) as client:
+                params = {"k": K} if alpha is None else {"k": K, "alpha": alpha}
+                served = [client.get("/api/search", params={"q": text, **params}).json()["hits"] for text in texts]
+            flags = [] if alpha is None else ["--alpha", str(alpha)]
+            result = run_cli(["search", *texts, "--data", small_gallery, "--cache-dir", cache, "--top-k", K, "--json",
+                              "-k", K, *flags])
+            assert result.code == 0, result.output
+            cli = [answer["hits"] for answer in json.loads(result.stdout)]
+            for lib, api, line in zip(library, served, cli):
+                assert [_key(h) for h in lib] == [_key(h) for h in api] == [_key(h) for h in line]
+                np.testing.assert_allclose([_scores(h) for h in api], [_scores(h) for h in lib], atol=1e-5)
+                np.testing.assert_allclose([_scores(h) for h in line], [_scores(h) for h in lib], atol=1e-5)
+
+
 @pytest.mark.slow
 def test_readme_python_example_runs(demo_dir, tmp_path, monkeypatch, capsys):
     readme = (REPO / "README.md").read_text()

@@ -8,6 +8,7 @@ through their stores, so each image is embedded once per encoder and captioned o
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 from functools import cached_property
 from pathlib import Path
 from typing import Callable, Sequence
@@ -355,7 +356,7 @@ class Pipeline:
         t = time.perf_counter()
         ranked = rank_candidates(cand, fusion.alpha, fusion.normalization)
         ranked.timings_ms["rerank"] = (time.perf_counter() - t) * 1e3 / max(1, len(cand))
-        ranked.fusion = fusion
+        ranked.fusion = replace(fusion, normalization=ranked.normalization)   # "auto" made concrete
         return ranked
 
     def results(self, gallery: GalleryIndex, ranked: Ranked, texts: Sequence[str]) -> list[SearchResult]:
