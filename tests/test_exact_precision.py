@@ -1,22 +1,31 @@
-"""The `exact` index in reduced precision is still exact: every scan precision returns the top-k of a
-numpy float64 oracle (score = float32 of the float64 dot product, equal scores the higher gallery row
-first), on galleries built to break a bf16 scan: near-ties at the k-th place, duplicate rows, zero
-rows, a zero query, a gallery smaller than a block or a group, k larger than the gallery. The
-fallback to fp32 is exercised and seen to trigger, and the stated error bound holds on real products.
+"""The `exact` index in every precision: fp32 is the fp32 product (within its rounding of a numpy
+float64 oracle), and a bf16 / fp16 scan is certified and re-scored, so it returns the oracle's top-k
+exactly (score = float32 of the float64 dot product, equal scores the higher gallery row first), on
+galleries built to break a reduced scan: near-ties at the k-th place, duplicate rows, zero rows, a zero
+query, a gallery smaller than a block or a group, k larger than the gallery. The fallback to fp32 is
+exercised and seen to trigger, the stated error bound holds on the products the scan computes, and a
+search that needs no reduced precision imports no torch.
 """
 
 from __future__ import annotations
 
+import subprocess
+import sys
+
 import numpy as np
 import pytest
-import torch
 
+from cgrs import cpu
 from cgrs.errors import DataError
 from cgrs.index import INDEXES, ExactIndex, exact_search
-from cgrs.index.exact import FEW_QUERIES, GROUP, _bound, cpu_features, fp32_gemm, prepare_gallery, resolve_precision
+from cgrs.index import exact as exact_module
+from cgrs.index.exact import (FEW_QUERIES, GROUP, _BITS, _bound, _decode, _Products, copy_precision,
+                              prepare_gallery, resolve_precision)
 
 K = 10
 PRECISIONS = ["bf16", "fp16", "fp32"]
+NATIVE_BF16 = cpu.cpu_info().native_bf16
+XEON = cpu.CpuInfo("GenuineIntel", "Xeon", frozenset({"avx512f", "avx512_bf16", "amx_bf16", "amx_tile"}))
 
 
 def unit(x: np.ndarray) -> np.ndarray:
@@ -33,13 +42,20 @@ def oracle(queries: np.ndarray, gallery: np.ndarray, k: int) -> tuple[np.ndarray
     return np.take_along_axis(scores, order, axis=1), order
 
 
-def check(queries, gallery, k=K, **options):
-    """The scan (never the direct path for small problems) against the oracle: same rows, same scores."""
-    stats: dict = {}
-    scores, rows = exact_search(queries, gallery, k, stats=stats, direct_macs=0, **options)
-    ref_scores, ref_rows = oracle(queries, gallery, k)
+def same_answer(scores, rows, ref_scores, ref_rows, precision):
+    """The oracle's rows; its scores exactly when re-scored (reduced scans), within fp32 rounding for fp32."""
     np.testing.assert_array_equal(rows, ref_rows)
-    np.testing.assert_array_equal(scores, ref_scores)
+    if precision == "fp32":
+        np.testing.assert_allclose(scores, ref_scores, rtol=0, atol=2e-6)
+    else:
+        np.testing.assert_array_equal(scores, ref_scores)
+
+
+def check(queries, gallery, k=K, precision="fp32", **options):
+    """The scan (never the direct path for small problems) against the oracle."""
+    stats: dict = {}
+    scores, rows = exact_search(queries, gallery, k, stats=stats, direct_scores=0, precision=precision, **options)
+    same_answer(scores, rows, *oracle(queries, gallery, k), precision)
     return stats
 
 
@@ -71,21 +87,30 @@ def test_near_ties_at_the_kth_place(precision):
 
 @pytest.mark.parametrize("precision", PRECISIONS)
 def test_duplicate_rows_tie_to_the_higher_row(precision):
+    """A reduced scan re-scores alike, so copies of a row tie and the higher rows come first; fp32 products
+    may round copies differently in the last bit (BLAS blocking), as FAISS's do: k copies, within that."""
     rng = np.random.default_rng(1)
     gallery = unit(rng.standard_normal((3000, 32)))
     queries = unit(rng.standard_normal((6, 32)))
     best = unit(queries + 0.05 * rng.standard_normal(queries.shape))
-    # query q's best row appears 25 times at scattered positions: the k best are its 10 highest copies
-    for q in range(len(queries)):
-        gallery[rng.choice(3000, 25, replace=False)] = best[q]
-    stats = check(queries, gallery, precision=precision)
-    scores, rows = exact_search(queries, gallery, K, precision=precision, direct_macs=0)
-    assert np.all(scores[:, 0] == scores[:, K - 1]) and np.all(np.diff(rows, axis=1) < 0)
+    copies = [np.sort(rng.choice(3000, 25, replace=False)) for _ in queries]
+    for q, rows in enumerate(copies):  # query q's best row appears 25 times at scattered positions
+        gallery[rows] = best[q]
+    stats: dict = {}
+    scores, rows = exact_search(queries, gallery, K, precision=precision, direct_scores=0, stats=stats)
     assert stats["fallback_alone"] == 0
+    for q in range(len(queries)):
+        assert set(rows[q].tolist()) <= set(copies[q].tolist())
+    if precision == "fp32":
+        assert np.all(scores[:, 0] - scores[:, K - 1] <= 2e-6)
+    else:
+        check(queries, gallery, precision=precision)
+        assert np.all(scores[:, 0] == scores[:, K - 1]) and np.all(np.diff(rows, axis=1) < 0)
 
 
 @pytest.mark.parametrize("precision", PRECISIONS)
 def test_zero_rows_and_zero_query(precision):
+    """Zero rows and a zero query score exactly 0 in any precision: ties, the highest rows first."""
     rng = np.random.default_rng(2)
     base = unit(rng.standard_normal((2000, 16)))
     queries = unit(rng.standard_normal((4, 16)))
@@ -94,9 +119,9 @@ def test_zero_rows_and_zero_query(precision):
     gallery = np.concatenate([base[:700], np.zeros((zeros, 16), np.float32), base[700:]])
     all_queries = np.concatenate([queries, np.zeros((1, 16), np.float32)])  # ... and a zero query
     stats = check(all_queries, gallery, precision=precision)
-    scores, rows = exact_search(all_queries, gallery, K, precision=precision, direct_macs=0)
+    scores, rows = exact_search(all_queries, gallery, K, precision=precision, direct_scores=0)
     assert rows[-1].tolist() == list(range(len(gallery) - 1, len(gallery) - 1 - K, -1))  # all ties: highest rows
-    assert set(rows[0].tolist()) <= set(range(700, 700 + zeros)) and np.all(scores[0] == 0)  # the zero rows, tied at 0
+    assert rows[0].tolist() == list(range(700 + zeros - 1, 700 + zeros - 1 - K, -1)) and np.all(scores[0] == 0)
     assert stats["fallback_fp32" if precision != "fp32" else "fallback_alone"] >= 1
 
 
@@ -108,10 +133,9 @@ def test_small_galleries_and_k_beyond_the_gallery(precision):
         gallery = unit(rng.standard_normal((n, 24)))
         check(queries, gallery, k=min(K, n), precision=precision)  # smaller than a block (and a group)
         for direct in (0, None):  # the scan, and the direct path small problems take by default
-            scores, rows = exact_search(queries, gallery, 50, precision=precision, direct_macs=direct)
+            scores, rows = exact_search(queries, gallery, 50, precision=precision, direct_scores=direct)
             assert rows.shape == (5, min(n, 50))
-            np.testing.assert_array_equal(rows, oracle(queries, gallery, min(n, 50))[1])
-            np.testing.assert_array_equal(scores, oracle(queries, gallery, min(n, 50))[0])
+            same_answer(scores, rows, *oracle(queries, gallery, min(n, 50)), precision)
 
 
 def test_fallback_triggers_and_stays_exact():
@@ -125,24 +149,23 @@ def test_fallback_triggers_and_stays_exact():
     assert stats["fallback_fp32"] == 0
 
 
-def test_bound_holds_on_real_products():
-    """The stated bound |bf16 scan score - q.g| <= A + B|a| on unit and unnormalised vectors."""
+def test_bound_holds_on_the_scan_products():
+    """The stated bound |scan score - q.g| <= A + B|a| on the products the scan computes (matrix products
+    and the few-query matrix-vector ones), on unit and unnormalised vectors."""
     rng = np.random.default_rng(5)
     cases = [(p, scale, d) for p in ("bf16", "fp16") for scale, d in ((1.0, 256), (37.0, 256), (1.0, 1024))]
     for precision, scale, d in cases:  # 1024: oneDNN blocks the sum, still in fp32
         gallery = (unit(rng.standard_normal((4000, d))) * rng.uniform(0.5, 1.5, (4000, 1)) * scale).astype(np.float32)
         queries = unit(rng.standard_normal((64, d)))
         gal = prepare_gallery(gallery, precision)
-        q32 = torch.from_numpy(queries)
-        qscan = q32.to(gal.scan.dtype)
-        a_bound, b_bound = _bound(q32.double(), qscan, gal, precision)
-        products = [(qscan @ gal.scan.T).double()]
-        if precision == "fp16":  # the few-query path's matrix-vector products too
-            products.append(torch.stack([torch.mv(gal.scan, qscan[i]) for i in range(8)]).double())
-        exact = torch.from_numpy(queries.astype(np.float64) @ gallery.astype(np.float64).T)
-        for approx in products:
-            error = (approx - exact[:len(approx)]).abs()
-            limit = a_bound[:len(approx), None] + b_bound * approx.abs()
+        exact = queries.astype(np.float64) @ gallery.astype(np.float64).T
+        for n in (64, FEW_QUERIES):
+            out = np.empty((n, len(gallery)), dtype=gal.scan.dtype)
+            _Products(queries[:n], gal, precision, use_copy=True)(-1, 0, len(gallery), out)
+            approx = _decode(out.view(_BITS[precision]), precision).astype(np.float64)
+            a_bound, b_bound = _bound(queries[:n], gal, precision)
+            error = np.abs(approx - exact[:n])
+            limit = a_bound[:, None] + b_bound * np.abs(approx)
             assert bool((error <= limit).all()), precision
             assert float((error / limit).max()) > 0.05  # and it is not vacuous
 
@@ -157,53 +180,79 @@ def test_index_precision_option_and_memory_mapped_gallery(tmp_path):
         index = INDEXES.create("exact", precision=precision)
         index.build(mapped)
         assert index.size == len(gallery) and index.describe()["precision"] == precision
-        assert index.describe()["copy"] == (precision if precision != "auto" else
-                                            ("bf16" if cpu_features()["native_bf16"] else "fp16"))
+        assert index.describe()["copy"] == (precision if precision != "auto" else "fp32")  # small: no copy
         assert isinstance(index._gallery.shards[0], np.memmap)  # the fp32 rows stay memory-mapped
-        if index.precision == "bf16":
-            assert index._gallery.scan.dtype == torch.bfloat16 and index._gallery.nbytes_scan == gallery.nbytes // 2
+        if precision in ("bf16", "fp16"):
+            assert index._gallery.scan.nbytes == gallery.nbytes // 2
         results[precision] = index.search(queries, K)
-    for precision in ("bf16", "fp16", "fp32"):
-        np.testing.assert_array_equal(results[precision][1], oracle(queries, gallery, K)[1])
-        np.testing.assert_array_equal(results[precision][0], results["auto"][0])
+        same_answer(*results[precision], *oracle(queries, gallery, K), index.describe()["scan"]["batch"])
     one = ExactIndex(precision="bf16")
     one.build(gallery)
     for q in range(len(queries)):  # one query at a time: the block-diagonal bf16 product, and the index
         stats: dict = {}
-        single = exact_search(queries[q], one._gallery, K, stats=stats, direct_macs=0)
+        single = exact_search(queries[q], one._gallery, K, stats=stats, direct_scores=0)
         assert stats["precision"] == "bf16"  # a kept bf16 copy scans few queries whatever the CPU
-        np.testing.assert_array_equal(single[1][0], results["fp32"][1][q])
-        np.testing.assert_array_equal(one.search(queries[q], K)[1][0], results["fp32"][1][q])
+        np.testing.assert_array_equal(single[1][0], results["bf16"][1][q])
+        np.testing.assert_array_equal(one.search(queries[q], K)[1][0], results["bf16"][1][q])
 
 
-def test_precision_names_and_cpu_detection():
-    features = cpu_features()
-    assert set(features) == {"vendor", "capability", "flags", "native_bf16", "fp32_gemm"}
-    assert resolve_precision("auto") == ("bf16" if features["native_bf16"] else "fp32")
-    assert resolve_precision("auto", 1) == ("bf16" if features["native_bf16"] else "fp16")
-    assert resolve_precision("auto", 1000) == resolve_precision("auto")
-    assert resolve_precision("fp32") == "fp32"
-    assert fp32_gemm("GenuineIntel") == "torch" and fp32_gemm("AuthenticAMD") == "numpy"
-    with pytest.raises(DataError, match="precision"):
+def test_precision_rules(monkeypatch):
+    """auto: no copy below REDUCED_MIN_VALUES; above, bf16 scanning everything on a CPU with native bf16,
+    else an fp16 copy scanned by at most FEW_QUERIES queries."""
+    big = exact_module.REDUCED_MIN_VALUES
+    assert copy_precision("auto", big - 1) == "fp32" and copy_precision("fp16", 10) == "fp16"
+    assert copy_precision("auto", big) == ("bf16" if NATIVE_BF16 else "fp16")
+    for n in (1, FEW_QUERIES):
+        assert resolve_precision("auto", n, "fp16") == "fp16" and resolve_precision("auto", n, "fp32") == "fp32"
+    assert resolve_precision("auto", FEW_QUERIES + 1, "fp16") == "fp32"
+    assert resolve_precision("fp16", 1000, "fp32") == "fp16"
+    monkeypatch.setattr(exact_module, "cpu_info", lambda: XEON)
+    assert copy_precision("auto", big) == "bf16"
+    assert resolve_precision("auto", 1000, "bf16") == "bf16" and resolve_precision("auto", 1, "bf16") == "bf16"
+    monkeypatch.setattr(exact_module, "cpu_info", lambda: cpu.CpuInfo("AuthenticAMD", "EPYC", frozenset({"avx2"})))
+    assert copy_precision("auto", big) == "fp16" and resolve_precision("auto", 1000, "bf16") == "fp32"
+
+
+def test_bad_input_names_the_culprit():
+    with pytest.raises(DataError, match="int4"):
         ExactIndex(precision="int4")  # type: ignore[arg-type]
-    with pytest.raises(DataError, match="NaN"):
+    with pytest.raises(DataError, match="query"):
         exact_search(np.full((1, 4), np.nan, np.float32), np.eye(4, dtype=np.float32), 2)
+    gallery = np.eye(6, dtype=np.float32)
+    gallery[4, 1] = np.inf
+    with pytest.raises(DataError, match="row 4"):
+        ExactIndex().build(gallery)
 
 
-@pytest.mark.parametrize("gemm", ["torch", "numpy"])
-def test_fp32_products_through_either_library(gemm, monkeypatch):
-    """The scan's fp32 products through torch (MKL) or numpy (OpenBLAS): the same exact answer."""
-    import cgrs.index.exact as exact
+@pytest.mark.parametrize("where", ["native", "emulated"])
+def test_bf16_where_native_scans_batches_and_one_query(where, monkeypatch):
+    """Where bf16 is native, auto keeps a bf16 copy and scans batches and single queries (the block-diagonal
+    product) in it, certified: the oracle's answer. ``emulated``: the same code on this CPU, told it is a
+    Xeon with AMX (torch emulates the bf16 products)."""
+    if where == "native" and not NATIVE_BF16:
+        pytest.skip("the CPU has no native bf16 (AMX / AVX-512-BF16)")
+    if where == "emulated":
+        monkeypatch.setattr(exact_module, "cpu_info", lambda: XEON)
+    monkeypatch.setattr(exact_module, "REDUCED_MIN_VALUES", 1000)
+    queries, gallery = near_ties(n=6000, n_queries=8, seed=10)
+    index = ExactIndex()
+    index.build(gallery)
+    assert index.describe()["copy"] == "bf16" and index.describe()["scan"] == {"1 query": "bf16", "batch": "bf16"}
+    same_answer(*index.search(queries, K), *oracle(queries, gallery, K), "bf16")
+    assert index.last_stats["precision"] == "bf16"
+    for q in range(len(queries)):
+        same_answer(*index.search(queries[q], K), *oracle(queries[q:q + 1], gallery, K), "bf16")
+    products = _Products(queries[:1], index._gallery, "bf16", use_copy=True)
+    assert products.diag is not None  # one query: the block-diagonal matrix product
+    out = np.empty((1, 4096), np.int16)
+    products(-1, 0, 4096, out)
+    approx = _decode(out, "bf16").astype(np.float64)
+    a_bound, b_bound = _bound(queries[:1], index._gallery, "bf16")
+    assert np.all(np.abs(approx - queries[:1].astype(np.float64) @ gallery[:4096].T.astype(np.float64))
+                  <= a_bound[:, None] + b_bound * np.abs(approx))
 
-    monkeypatch.setattr(exact, "fp32_gemm", lambda vendor=None: gemm)
-    queries, gallery = near_ties(n=4000, n_queries=6, seed=8)
-    check(queries, gallery, precision="fp32")
-    check(queries, gallery, precision="fp32", gallery_block=333, query_batch=4)
-    scores, rows = exact_search(queries, gallery, K)  # the dense path of a small gallery
-    np.testing.assert_array_equal(rows, oracle(queries, gallery, K)[1])
 
-
-def test_few_queries_scan_the_fp16_copy():
+def test_few_queries_scan_the_fp16_copy(monkeypatch):
     """One or two queries against a gallery's fp16 copy take the matrix-vector path: exact on near-ties,
     duplicate rows, and zero rows (which it cannot certify: it falls back to fp32, still exact); a
     gallery too long for fp16 keeps no copy under auto and is refused when fp16 is forced."""
@@ -211,27 +260,43 @@ def test_few_queries_scan_the_fp16_copy():
     rng = np.random.default_rng(9)
     gallery[rng.choice(6000, 30, replace=False)] = gallery[int(oracle(queries[:1], gallery, 1)[1][0, 0])]
     gal = prepare_gallery(gallery, "fp16")
-    assert gal.scan.dtype == torch.float16
+    assert gal.scan.dtype == np.float16
     for n in range(1, FEW_QUERIES + 1):
         for precision in ("auto", "fp16"):
             stats: dict = {}
-            scores, rows = exact_search(queries[:n], gal, K, precision=precision, stats=stats, direct_macs=0)
-            ref_scores, ref_rows = oracle(queries[:n], gallery, K)
-            np.testing.assert_array_equal(rows, ref_rows)
-            np.testing.assert_array_equal(scores, ref_scores)
-            assert stats["precision"] == ("bf16" if precision == "auto" and cpu_features()["native_bf16"] else "fp16")
-            assert stats["fallback_fp32"] == 0
+            scores, rows = exact_search(queries[:n], gal, K, precision=precision, stats=stats, direct_scores=0)
+            same_answer(scores, rows, *oracle(queries[:n], gallery, K), "fp16")
+            assert stats["precision"] == "fp16" and stats["fallback_fp32"] == 0
     zeros = np.concatenate([gallery[:100], np.zeros((9000, gallery.shape[1]), np.float32)])
     stats = {}
     scores, rows = exact_search(np.zeros((1, gallery.shape[1]), np.float32), prepare_gallery(zeros, "fp16"), K,
-                                precision="fp16", stats=stats, direct_macs=0)
+                                precision="fp16", stats=stats, direct_scores=0)
     assert rows[0].tolist() == list(range(len(zeros) - 1, len(zeros) - 1 - K, -1)) and stats["fallback_fp32"] == 1
     big = queries[:1] * 40000  # beyond fp16's range: that query is scanned in fp32, still exact
     stats = {}
-    scores, rows = exact_search(big, gal, K, precision="fp16", stats=stats, direct_macs=0)
-    np.testing.assert_array_equal(rows, oracle(big, gallery, K)[1])
+    scores, rows = exact_search(big, gal, K, precision="fp16", stats=stats, direct_scores=0)
+    same_answer(scores, rows, *oracle(big, gallery, K), "fp16")
     assert stats["precision"] == "fp32"
+    monkeypatch.setattr(exact_module, "REDUCED_MIN_VALUES", 1000)
     long = gallery * 1000
-    assert prepare_gallery(long, "auto").precision == ("bf16" if cpu_features()["native_bf16"] else "fp32")
+    assert prepare_gallery(long, "auto").copy == ("bf16" if NATIVE_BF16 else "fp32")
     with pytest.raises(DataError, match="fp16"):
         prepare_gallery(long, "fp16")
+
+
+def test_no_torch_without_reduced_precision():
+    """`import cgrs.index` and searches that need no reduced precision (a 2,000 x 256 gallery, batched and
+    one query, filtered too) import no torch."""
+    code = (
+        "import sys, numpy as np\n"
+        "import cgrs.index\n"
+        "from cgrs.index import ExactIndex\n"
+        "rng = np.random.default_rng(0)\n"
+        "g = rng.standard_normal((2000, 256)).astype(np.float32)\n"
+        "index = ExactIndex(); index.build(g)\n"
+        "index.search(g[:100], 10); index.search(g[0], 10); index.search(g[:3], 10, mask=np.arange(2000) % 3 == 0)\n"
+        "assert 'torch' not in sys.modules, 'torch imported'\n"
+        "print(index.last_stats['precision'])\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "fp32"

@@ -16,7 +16,7 @@ import numpy as np
 from pydantic import Field
 
 from ..registry import Options
-from .base import INDEXES, VectorIndex
+from .base import INDEXES, VectorIndex, check_mask, no_results
 
 ADD_CHUNK = 65_536
 
@@ -42,6 +42,10 @@ class _FaissIndex(VectorIndex):
     def _apply_search_params(self) -> None:
         """Push the search-time parameters into the FAISS object."""
 
+    def _filtered(self, selector, k: int):
+        """FAISS search parameters that restrict a search to ``selector``'s rows."""
+        return _faiss().SearchParameters(sel=selector)
+
     def build(self, vectors: np.ndarray) -> None:
         if vectors.ndim != 2 or len(vectors) == 0:
             raise ValueError(f"{self.name}: need a non-empty (n, d) matrix, got shape {vectors.shape}")
@@ -57,14 +61,24 @@ class _FaissIndex(VectorIndex):
     def size(self) -> int:
         return 0 if self._index is None else int(self._index.ntotal)
 
-    def search(self, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    def search(self, queries: np.ndarray, k: int, mask: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Top-k rows; a ``mask`` becomes an ID selector (a bitmap), applied inside the search. An approximate
+        index may find fewer than k allowed rows (rows -1)."""
         if self._index is None:
             raise RuntimeError(f"{self.name} index searched before build()")
         queries = np.asarray(queries, dtype=np.float32)
         if queries.ndim == 1:
             queries = queries[None, :]
-        k = min(k, self.size)
-        scores, indices = self._index.search(np.ascontiguousarray(queries), k)
+        mask = check_mask(mask, self.size)
+        k = min(k, self.size if mask is None else int(np.count_nonzero(mask)))
+        if k == 0:
+            return no_results(len(queries))
+        params = None
+        if mask is not None:
+            bitmap = np.packbits(mask, bitorder="little")  # it and the selector live as long as this frame
+            selector = _faiss().IDSelectorBitmap(len(bitmap), _faiss().swig_ptr(bitmap))
+            params = self._filtered(selector, k)
+        scores, indices = self._index.search(np.ascontiguousarray(queries), k, params=params)
         return scores.astype(np.float32), indices.astype(np.int64)
 
     def save(self, path: Path) -> None:
@@ -154,11 +168,14 @@ class FaissHNSW(_FaissIndex):
         self.ef_search = int(ef_search)
         self._apply_search_params()
 
-    def search(self, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    def _filtered(self, selector, k: int):
+        return _faiss().SearchParametersHNSW(sel=selector, efSearch=max(int(self._index.hnsw.efSearch), k))
+
+    def search(self, queries: np.ndarray, k: int, mask: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         if self._index is not None and self._index.hnsw.efSearch < k:
             self._index.hnsw.efSearch = k  # the beam must hold k results
         try:
-            return super().search(queries, k)
+            return super().search(queries, k, mask)
         finally:
             self._apply_search_params()
 
@@ -237,6 +254,9 @@ class FaissIVF(_FaissIndex):
     def set_search(self, nprobe: int) -> None:
         self.nprobe = int(nprobe)
         self._apply_search_params()
+
+    def _filtered(self, selector, k: int):
+        return _faiss().SearchParametersIVF(sel=selector, nprobe=int(self._index.nprobe))
 
     def describe(self) -> dict:
         return {"name": self.name, "size": self.size, "nlist": self.nlist, "nprobe": self.nprobe,
