@@ -169,7 +169,7 @@ def run_random(cache: Path) -> None:
                      f"{r['import_rss_mb']:,.0f}", "-" if build is None else f"{build:,.0f}"])
     from cgrs.index.exact import MAX_BLOCK_BYTES, working_memory_bytes
 
-    bound = working_memory_bytes(N_QUERIES, K, N_RANDOM // 16_384 + 1) / 2**20
+    bound = working_memory_bytes(N_QUERIES) / 2**20
     body = "\n".join([
         f"Software: {software()}. Load average {load_start} at start, {load_average()} at the end "
         "(the CPUs were shared with other jobs: latencies are noisy).",

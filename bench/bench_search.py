@@ -30,7 +30,7 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 from _search_common import random_gallery, table  # noqa: E402
 from cgrs.index import ExactIndex  # noqa: E402
-from cgrs.index.exact import DEFAULT_GALLERY_BLOCK, DEFAULT_QUERY_BATCH, GROUP, cpu_features  # noqa: E402
+from cgrs.index.exact import DEFAULT_GALLERY_BLOCK, DEFAULT_QUERY_BATCH, GROUP, REDUCED_MIN_VALUES  # noqa: E402
 from common import RESULTS, stamp  # noqa: E402
 from harness import header_markdown, interleaved, load_average, machine_info, ratio  # noqa: E402
 
@@ -77,15 +77,15 @@ def methods_for(gallery: np.ndarray):
 
     flat = faiss.IndexFlatIP(gallery.shape[1])
     flat.add(gallery)
-    exact32 = ExactIndex(precision="fp32")
-    exact32.build(gallery)
-    auto = ExactIndex(precision="auto")  # what users get: bf16 where native, else fp32 batches + fp16 few queries
+    auto = ExactIndex(precision="auto")  # what users get: fp32, or a reduced copy on large galleries
     auto.build(gallery)
     scan = auto.describe()["scan"]
-    name = f"cgrs exact auto (batch {scan['batch']}, one query {scan['1 query']}; certified)"
-    methods = {"FAISS IndexFlatIP": lambda q: flat.search(q, K)[1],
-               "cgrs exact fp32": lambda q: exact32.search(q, K)[1],
-               name: lambda q: auto.search(q, K)[1]}
+    name = f"cgrs exact auto (batch {scan['batch']}, one query {scan['1 query']})"
+    methods = {"FAISS IndexFlatIP": lambda q: flat.search(q, K)[1], name: lambda q: auto.search(q, K)[1]}
+    if set(scan.values()) != {"fp32"}:  # auto scans a reduced copy somewhere: plain fp32 beside it
+        exact32 = ExactIndex(precision="fp32")
+        exact32.build(gallery)
+        methods["cgrs exact fp32"] = lambda q: exact32.search(q, K)[1]
     single_only = {}
     if scan["1 query"] != "fp16":  # where auto scans one query otherwise (native bf16): the fp16 copy beside it
         exact16 = ExactIndex(precision="fp16")
@@ -147,13 +147,14 @@ def render(info: dict, before, after, results: list[dict]) -> str:
         "",
         f"k = {K}. Methods interleaved over rounds (median of per-round ratios; x FAISS > 1 = faster than FAISS "
         "IndexFlatIP). cgrs exact: query batches of "
-        f"{DEFAULT_QUERY_BATCH}, gallery blocks of {DEFAULT_GALLERY_BLOCK:,} rows, groups of {GROUP} columns; auto: "
-        "the scan precision `resolve_precision` picks on this CPU (bf16 oneDNN where native; else fp32 batches "
-        f"through {cpu_features()['fp32_gemm']} and an fp16 copy for one query), candidates certified by the "
-        "error bound, re-scored exactly (cgrs/index/exact.py). Forced bf16 is left out where bf16 is not "
-        "native (emulated: about 7x slower than fp32). "
+        f"{DEFAULT_QUERY_BATCH}, gallery blocks of {DEFAULT_GALLERY_BLOCK:,} rows, groups of {GROUP} columns; fp32: "
+        "numpy BLAS products, the answer itself; auto: galleries of at least "
+        f"{REDUCED_MIN_VALUES:,} values keep a reduced copy (bf16 where native, scanning every batch; else fp16, "
+        "scanning one or two queries), whose candidates are certified by the error bound and re-scored exactly "
+        "(cgrs/index/exact.py). Forced bf16 is left out where bf16 is not native (emulated: about 7x slower "
+        "than fp32). "
         "\"identical\": share of queries whose ordered top-10 equals fp32 brute force (float64 products rounded "
-        "to float32, ties: higher row first); FAISS may order near-equal scores differently.",
+        "to float32, ties: higher row first); fp32 products (FAISS's, cgrs's) may order near-equal scores differently.",
         "",
         table(["gallery", "method", "batched ms", "batched q/s", "x FAISS (batched)", "one query ms",
                "x FAISS (one query)", "identical top-10"],

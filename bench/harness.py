@@ -18,34 +18,20 @@ import os
 import platform
 import statistics
 import time
-from pathlib import Path
 from typing import Callable
 
-FLAGS = ("avx2", "f16c", "avx512f", "avx512_bf16", "avx512_fp16", "amx_tile", "amx_bf16", "amx_int8")
-
-
-def _cpuinfo() -> tuple[str, set[str]]:
-    model, flags = platform.processor() or "unknown CPU", set()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name") and model in ("", "unknown CPU", platform.processor()):
-                model = line.split(":", 1)[1].strip()
-            elif line.startswith("flags") and not flags:
-                flags = set(line.split(":", 1)[1].split())
-    except OSError:
-        pass
-    return model, flags
+from cgrs.cpu import KERNEL_FLAGS, cpu_info
 
 
 def machine_info() -> dict:
-    """CPU model, core count, the flags that matter for the kernels (AVX-512, BF16, AMX), Python,
-    numpy, torch (and its CPU capability and threads) and FAISS versions.
+    """CPU model, core count, the flags that matter for the kernels (``cgrs.cpu.KERNEL_FLAGS``: AVX-512,
+    BF16, AMX), Python, numpy, torch (its CPU capability and threads, read only here) and FAISS versions.
 
     Example: ``machine_info()["flags"]["amx_bf16"]`` is True on a Sapphire Rapids Xeon."""
     import numpy as np
 
-    model, flags = _cpuinfo()
-    info = {"cpu": model, "cores": os.cpu_count(), "flags": {f: f in flags for f in FLAGS},
+    cpu = cpu_info()
+    info = {"cpu": cpu.model, "cores": os.cpu_count(), "flags": {f: f in cpu.flags for f in KERNEL_FLAGS},
             "python": platform.python_version(), "numpy": np.__version__}
     try:
         import torch
@@ -118,7 +104,7 @@ def idle_verdict(before: tuple[float, ...], after: tuple[float, ...], cores: int
 
 def header_markdown(info: dict, before: tuple[float, ...], after: tuple[float, ...]) -> list[str]:
     """Lines to paste above a result table: machine, software, load before/after and the verdict."""
-    flags = ", ".join(f for f, on in info["flags"].items() if on) or "none of " + ", ".join(FLAGS)
+    flags = ", ".join(f for f, on in info["flags"].items() if on) or "none of " + ", ".join(info["flags"])
     verdict = idle_verdict(before, after, info["cores"])
     fmt = lambda load: "/".join(f"{x:.2f}" for x in load)  # noqa: E731
     lines = [f"Machine: {info['cores']} cores, {info['cpu']}; flags: {flags}.",

@@ -6,6 +6,8 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
+from cgrs import cpu
+
 BENCH = Path(__file__).resolve().parents[1] / "bench"
 sys.path.insert(0, str(BENCH))
 import harness  # noqa: E402
@@ -26,10 +28,34 @@ def test_interleaved_rounds_and_ratios():
     assert result["ratios"]["a", "b"] > 0
 
 
-def test_machine_info_load_and_verdict():
+def test_machine_info_reports_this_cpu_and_a_xeon(monkeypatch):
+    """The header's flags are this CPU's as /proc/cpuinfo lists them (read here independently), and a
+    Sapphire Rapids Xeon's AMX flags come through as such."""
     info = harness.machine_info()
     assert {"cpu", "cores", "flags", "torch", "numpy", "torch_cpu_capability"} <= set(info)
-    assert {"avx512f", "avx512_bf16", "amx_bf16", "amx_tile"} <= set(info["flags"])
+    listed: set[str] = set()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("flags"):
+                listed = set(line.split(":", 1)[1].split())
+                break
+    except OSError:
+        pass
+    assert {f for f, on in info["flags"].items() if on} == listed & set(cpu.KERNEL_FLAGS)
+    xeon = cpu.parse_cpuinfo("vendor_id\t: GenuineIntel\nmodel name\t: Intel(R) Xeon(R) Platinum 8480+\n"
+                             "flags\t\t: fpu avx2 f16c avx512f avx512_bf16 amx_tile amx_bf16 amx_int8\n")
+    monkeypatch.setattr(harness, "cpu_info", lambda: xeon)
+    info = harness.machine_info()
+    assert info["cpu"] == "Intel(R) Xeon(R) Platinum 8480+"
+    assert info["flags"]["amx_bf16"] and info["flags"]["avx512_bf16"] and not info["flags"]["avx512_fp16"]
+    line = harness.header_markdown(info, (0, 0, 0), (0, 0, 0))[0]
+    assert "amx_bf16" in line and "avx512_fp16" not in line
+    monkeypatch.setattr(harness, "cpu_info", lambda: cpu.parse_cpuinfo("model name\t: Old CPU\nflags\t: fpu sse2\n"))
+    assert "none of avx2" in harness.header_markdown(harness.machine_info(), (0, 0, 0), (0, 0, 0))[0]
+
+
+def test_load_and_verdict():
+    info = harness.machine_info()
     load = harness.load_average()
     assert len(load) == 3
     assert harness.idle_verdict((0.5, 0, 0), (0.9, 0, 0), cores=2) == "idle"

@@ -19,8 +19,17 @@ from cgrs import cpu
 from cgrs.errors import DataError
 from cgrs.index import INDEXES, ExactIndex, exact_search
 from cgrs.index import exact as exact_module
-from cgrs.index.exact import (FEW_QUERIES, GROUP, _BITS, _bound, _decode, _Products, copy_precision,
-                              prepare_gallery, resolve_precision)
+from cgrs.index.exact import (
+    _BITS,
+    FEW_QUERIES,
+    GROUP,
+    _bound,
+    _decode,
+    _Products,
+    copy_precision,
+    prepare_gallery,
+    resolve_precision,
+)
 
 K = 10
 PRECISIONS = ["bf16", "fp16", "fp32"]

@@ -76,11 +76,4 @@ def native_reduced_precisions(device: str = "cpu", info: CpuInfo | None = None) 
     return {name for name, native in (("bf16", info.native_bf16), ("fp16", info.native_fp16)) if native}
 
 
-def fp32_gemm(info: CpuInfo | None = None) -> str:
-    """Which library multiplies fp32 matrices fastest here: ``torch`` (MKL) on Intel CPUs, ``numpy`` (its
-    OpenBLAS) elsewhere, where MKL runs generic code at half OpenBLAS's speed (bench/results/attempts-speed.md)."""
-    vendor = (info or cpu_info()).vendor
-    return "torch" if vendor in ("GenuineIntel", "") else "numpy"
-
-
-__all__ = ["CpuInfo", "cpu_info", "fp32_gemm", "native_reduced_precisions", "parse_cpuinfo"]
+__all__ = ["CpuInfo", "KERNEL_FLAGS", "cpu_info", "native_reduced_precisions", "parse_cpuinfo"]

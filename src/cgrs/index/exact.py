@@ -85,6 +85,7 @@ REDUCED_MIN_VALUES = 1 << 23
 # A search of at most this many (query, row) pairs over at most DIRECT_ROWS rows selects from its whole score matrix.
 DIRECT_SCORES = 1 << 22
 DIRECT_ROWS = 4096
+SORT_SCORES = 512  # up to this many, a full sort costs less than the partition's extra steps
 # A mask allowing at most 1/GATHER_FRACTION of the rows gathers them; a denser one masks the scores.
 GATHER_FRACTION = 8
 # Bytes of gathered fp32 rows re-scored per chunk: they stay in the cache while they are summed.
@@ -311,6 +312,17 @@ def _segments(gal: PreparedGallery, block: int, use_copy: bool) -> list[tuple[in
     return out
 
 
+def _fp32_scores(queries: np.ndarray, rows: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """``queries @ rows.T`` in fp32: a BLAS matrix product, or for at most ``FEW_QUERIES`` queries row-wise dot
+    products on this thread (as FAISS's one-query scan): a threaded BLAS call waits for busy cores."""
+    if len(queries) > FEW_QUERIES:
+        return np.matmul(queries, rows.T, out=out)
+    out = np.empty((len(queries), len(rows)), dtype=np.float32) if out is None else out
+    for i, query in enumerate(queries):
+        np.vecdot(rows, query, out=out[i])
+    return out
+
+
 class _Products:
     """Scan scores of one query batch against gallery blocks, written into a numpy buffer: fp32 through
     numpy's BLAS; bf16 / fp16 through torch (the copy's or the block's rounded rows), fp16 summed in fp32."""
@@ -336,7 +348,7 @@ class _Products:
         """Fill ``out`` (batch, width); returns the fp32 rows read (to release their pages), if any."""
         rows = None if shard < 0 else self.gal.shards[shard][start:start + width]
         if self.precision == "fp32":
-            np.matmul(self.queries, np.asarray(rows, dtype=np.float32).T, out=out)
+            _fp32_scores(self.queries, np.asarray(rows, dtype=np.float32), out)
             return rows
         torch = self.torch
         tile = self.copy[start:start + width] if rows is None else \
@@ -400,7 +412,9 @@ def _scan(queries: np.ndarray, gal: PreparedGallery, k: int, precision: str, cer
             merged = np.concatenate([best, lower], axis=1)
             best = np.partition(merged, merged.shape[1] - k, axis=1)[:, -k:]
             thr = _threshold(best.min(axis=1), a_b, bound_b)
-            qi, gj = np.nonzero(np.where(lower < 0, 0, lower) >= thr[:, None])  # upper bounds of the maxima
+            # an all-negative group's maximum is below 0 (above every positive threshold)
+            upper = lower if thr.min() > 0 else np.maximum(lower, 0)
+            qi, gj = np.divmod(np.flatnonzero(upper >= thr[:, None]), groups)
             if max_groups is not None and len(qi):
                 counts += np.bincount(qi, minlength=rq)
                 bad |= counts > max_groups
@@ -425,7 +439,7 @@ def _finish(queries: np.ndarray, gal: PreparedGallery, k: int, precision: str, c
     out_s, out_i = np.zeros((rq, k), np.float32), np.zeros((rq, k), np.int64)
     parts = []
     for qi, vals, first, groups, low in pool:
-        live = (np.where(low < 0, 0, low) >= thr[qi]) & ~bad[qi]
+        live = (np.maximum(low, 0) >= thr[qi]) & ~bad[qi]
         qi, vals, first = qi[live], _decode(vals[live], precision), first[live]
         p, lane = np.nonzero(vals >= thr[qi][:, None])
         parts.append((qi[p], first[p] + lane * groups, vals[p, lane]))  # the strided group layout
@@ -472,12 +486,20 @@ def _select(cq: np.ndarray, rows: np.ndarray, scores: np.ndarray, n_q: int, k: i
 def _direct(queries: np.ndarray, gal: PreparedGallery, k: int) -> tuple[np.ndarray, np.ndarray]:
     """A search small enough to select from its whole fp32 score matrix."""
     gallery = np.concatenate(gal.shards) if len(gal.shards) > 1 else gal.shards[0]
-    scores = queries @ np.asarray(gallery, dtype=np.float32).T
+    scores = _fp32_scores(queries, np.asarray(gallery, dtype=np.float32))
     n = scores.shape[1]
+    if scores.size <= SORT_SCORES:  # one stable sort of the reversed columns: ties keep the higher row first
+        rows = n - 1 - np.argsort(-scores[:, ::-1], axis=1, kind="stable")[:, :k]
+        return scores[np.arange(len(rows))[:, None], rows], rows
     kth = np.partition(scores, n - k, axis=1)[:, n - k:n - k + 1]
     cq, rows = np.nonzero(scores >= kth)
     vals = scores[cq, rows]
-    _, pick = _select(cq, rows, vals, len(queries), k)
+    if len(rows) == k * len(queries):  # no tie at the k-th place: each query's k rows, ascending; stably
+        # sorted reversed, equal scores keep the higher row first
+        pick = k - 1 - np.argsort(-vals.reshape(-1, k)[:, ::-1], axis=1, kind="stable") + \
+            np.arange(0, len(rows), k)[:, None]
+    else:
+        _, pick = _select(cq, rows, vals, len(queries), k)
     return vals[pick], rows[pick]
 
 
@@ -515,10 +537,10 @@ def exact_search(queries: np.ndarray, gallery: np.ndarray | Sequence[np.ndarray]
         return no_results(len(queries), k)
     if not np.isfinite(queries).all():
         raise DataError("a query vector has a NaN or infinite value: check the encoder's input")
-    options = dict(query_batch=query_batch, gallery_block=gallery_block, release=release, precision=precision,
-                   max_candidates=max_candidates, stats=stats, direct_scores=direct_scores)
     if allowed is not None and (allowed.all() or gal.total <= DIRECT_ROWS
                                 or np.count_nonzero(allowed) * GATHER_FRACTION <= gal.total):
+        options = dict(query_batch=query_batch, gallery_block=gallery_block, release=release, precision=precision,
+                       max_candidates=max_candidates, stats=stats, direct_scores=direct_scores)
         if allowed.all():
             return exact_search(queries, gal, k, **options)
         index = np.flatnonzero(allowed)
@@ -530,8 +552,7 @@ def exact_search(queries: np.ndarray, gallery: np.ndarray | Sequence[np.ndarray]
     certify = scan != "fp32"
     if scan not in ("fp32", gal.precision):  # norms of another rounding: measured, no copy kept
         gal = prepare_gallery(gal.shards, scan, keep_scan=False, release=release)
-    longest = float(np.linalg.norm(queries, axis=1).max())
-    if scan == "fp16" and max(longest, gal.max_scan_norm * longest) > 2.0 ** 15:
+    if scan == "fp16" and max(1, gal.max_scan_norm) * float(np.linalg.norm(queries, axis=1).max()) > 2.0 ** 15:
         scan = "fp32"  # fp16 would overflow
     info = {"precision": scan, "fallback_fp32": 0, "fallback_alone": 0, "mask": "scores" if allowed is not None else None}
     if stats is not None:
