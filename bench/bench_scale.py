@@ -167,9 +167,12 @@ def run_random(cache: Path) -> None:
         rows.append([label, ", ".join(f"{k} {v}" for k, v in params.items()), r["batched_ms_per_query"], r["single_ms"],
                      r["recall"], f"{r['peak_rss_mb']:,.0f}", f"{r['rss_anon_mb']:,.0f} + {r['rss_file_mb']:,.0f}",
                      f"{r['import_rss_mb']:,.0f}", "-" if build is None else f"{build:,.0f}"])
-    from cgrs.index.exact import MAX_BLOCK_BYTES, working_memory_bytes
+    from cgrs.index.exact import DEFAULT_GALLERY_BLOCK, DEFAULT_MAX_CANDIDATES, DEFAULT_QUERY_BATCH, GROUP, MAX_BLOCK_BYTES
 
-    bound = working_memory_bytes(N_QUERIES) / 2**20
+    # exact search's scratch memory, an upper bound: one fp32 score tile plus the kept groups (at most
+    # DEFAULT_MAX_CANDIDATES groups of GROUP scores and their indices per query of a batch)
+    batch = min(N_QUERIES, DEFAULT_QUERY_BATCH)
+    bound = (4 * batch * DEFAULT_GALLERY_BLOCK + batch * DEFAULT_MAX_CANDIDATES * (4 * GROUP + 32)) / 2**20
     body = "\n".join([
         f"Software: {software()}. Load average {load_start} at start, {load_average()} at the end "
         "(the CPUs were shared with other jobs: latencies are noisy).",

@@ -294,18 +294,19 @@ def test_few_queries_scan_the_fp16_copy(monkeypatch):
 
 
 def test_no_torch_without_reduced_precision():
-    """`import cgrs.index` and searches that need no reduced precision (a 2,000 x 256 gallery, batched and
-    one query, filtered too) import no torch."""
+    """`import cgrs.index` and searches that need no reduced precision (galleries of 2,000 and 30,000 x 256,
+    batched and one query, filtered too) import no torch."""
     code = (
         "import sys, numpy as np\n"
         "import cgrs.index\n"
         "from cgrs.index import ExactIndex\n"
         "rng = np.random.default_rng(0)\n"
-        "g = rng.standard_normal((2000, 256)).astype(np.float32)\n"
-        "index = ExactIndex(); index.build(g)\n"
-        "index.search(g[:100], 10); index.search(g[0], 10); index.search(g[:3], 10, mask=np.arange(2000) % 3 == 0)\n"
-        "assert 'torch' not in sys.modules, 'torch imported'\n"
-        "print(index.last_stats['precision'])\n")
+        "for n in (2000, 30000):\n"
+        "    g = rng.standard_normal((n, 256)).astype(np.float32)\n"
+        "    index = ExactIndex(); index.build(g)\n"
+        "    index.search(g[:100], 10); index.search(g[0], 10); index.search(g[:3], 10, mask=np.arange(n) % 3 == 0)\n"
+        "    assert 'torch' not in sys.modules, 'torch imported'\n"
+        "    print(index.last_stats['precision'])\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
-    assert out.stdout.strip() == "fp32"
+    assert out.stdout.split() == ["fp32", "fp32"]

@@ -115,7 +115,7 @@ def test_exact_ties_among_allowed_rows(kind):
 @pytest.mark.parametrize("precision", ["fp32", "bf16", "fp16"])
 def test_exact_gathers_sparse_masks_and_masks_the_scores_of_dense_ones(precision, tmp_path):
     rng = np.random.default_rng(2)
-    n = 2 * DIRECT_ROWS
+    n = max(6000, 2 * DIRECT_ROWS)
     gallery, queries = unit(rng.standard_normal((n, 32))), unit(rng.standard_normal((5, 32)))
     np.save(tmp_path / "g.npy", gallery)
     mapped = np.load(tmp_path / "g.npy", mmap_mode="r")

@@ -3,10 +3,11 @@
 How a search runs (``exact_search``):
 
 1. **Products.** Query batches are multiplied with gallery blocks in the *scan precision*
-   (``resolve_precision``): fp32 through numpy's BLAS, the answer itself, exact to the standard of
-   FAISS's IndexFlatIP and of the official GeoText-1652 evaluation (fp32 sums: a score is within
+   (``resolve_precision``): fp32 through numpy, the answer itself, exact to the standard of FAISS's
+   IndexFlatIP and of the official GeoText-1652 evaluation (fp32 sums: a score is within
    ``d 2^-24 |q| |g|`` of the true product, and BLAS may round two equal rows differently in the last
-   bit). A gallery big enough to be bound by memory (``REDUCED_MIN_VALUES``) keeps a reduced copy
+   bit); a BLAS matrix product for a batch, row-wise dot products on the calling thread for one or two
+   queries (``_fp32_scores``: a threaded BLAS call would wait for busy cores). A gallery big enough to be bound by memory (``REDUCED_MIN_VALUES``) keeps a reduced copy
    beside its fp32 rows (``prepare_gallery``): bf16 where the CPU multiplies bf16 natively (AMX /
    AVX-512-BF16 through torch's oneDNN; every batch is scanned in it, one query as ``DIAG_ROWS``
    block-diagonal copies, a matrix product and not the matrix-vector one oneDNN runs far below AMX
@@ -16,7 +17,7 @@ How a search runs (``exact_search``):
    maxima (taken over the scores' bits as integers) are compared: the ``k`` best maxima seen so far
    are ``k`` distinct rows' scores, so their minimum bounds ``t_k``, the k-th best score, from below,
    and only groups whose maximum reaches the threshold below are kept, with their scores. Small
-   searches (``DIRECT_SCORES``) skip the grouping and select from the whole score matrix.
+   searches (``DIRECT_ROWS``, ``DIRECT_SCORES``) skip the grouping and select from the whole score matrix.
 3. **Certification** (reduced scans only). With an error bound ``e(a) = A + B|a|`` on a scan score
    ``a`` (below), the k-th best true score is at least ``lo = t - A - B|t|`` for any lower bound
    ``t`` of ``t_k``; a row whose scan score could still reach it (``a + A + B|a| >= lo``) is a
@@ -83,8 +84,8 @@ DEFAULT_MAX_CANDIDATES = 256
 # Under ``auto`` a gallery of fewer values keeps no reduced copy: it is read from the cache, fp32 is as fast.
 REDUCED_MIN_VALUES = 1 << 23
 # A search of at most this many (query, row) pairs over at most DIRECT_ROWS rows selects from its whole score matrix.
-DIRECT_SCORES = 1 << 22
-DIRECT_ROWS = 4096
+DIRECT_SCORES = 1 << 21
+DIRECT_ROWS = 2048
 SORT_SCORES = 512  # up to this many, a full sort costs less than the partition's extra steps
 # A mask allowing at most 1/GATHER_FRACTION of the rows gathers them; a denser one masks the scores.
 GATHER_FRACTION = 8
@@ -234,14 +235,14 @@ def prepare_gallery(gallery: np.ndarray | Sequence[np.ndarray] | PreparedGallery
         raise DataError(f"gallery shards have different dimensions {sorted(dims)}: embed them with one encoder")
     dim = dims.pop() if dims else (shards[0].shape[1] if shards and shards[0].ndim == 2 else 0)
     lengths = [len(s) for s in shards]
-    total = int(sum(lengths))
+    total, offsets = int(sum(lengths)), np.cumsum([0] + lengths[:-1]).astype(np.int64)
     requested, precision = precision, copy_precision(precision, total * dim)
     reduced = precision != "fp32"
     scan = np.empty((total, dim), dtype=np.float16 if precision == "fp16" else np.int16) \
         if reduced and keep_scan else None
     max_norm = max_scan = max_delta = 0.0
     block = max(1, block_values // max(1, dim))
-    for shard, offset in zip(shards, np.cumsum([0] + lengths[:-1])):
+    for shard, offset in zip(shards, offsets):
         for start in range(0, len(shard), block):
             rows = shard[start:start + block]
             g = np.asarray(rows, dtype=np.float32)
@@ -264,7 +265,6 @@ def prepare_gallery(gallery: np.ndarray | Sequence[np.ndarray] | PreparedGallery
                     scan[offset + start:offset + start + len(g)] = stored
             if release is None or release:
                 release_pages(rows)
-    offsets = np.cumsum([0] + lengths[:-1]).astype(np.int64)
     return PreparedGallery(shards, offsets, total, dim, precision, scan, max_norm,
                            max_scan if reduced else max_norm, max_delta)
 
@@ -325,7 +325,7 @@ def _fp32_scores(queries: np.ndarray, rows: np.ndarray, out: np.ndarray | None =
 
 class _Products:
     """Scan scores of one query batch against gallery blocks, written into a numpy buffer: fp32 through
-    numpy's BLAS; bf16 / fp16 through torch (the copy's or the block's rounded rows), fp16 summed in fp32."""
+    numpy (``_fp32_scores``); bf16 / fp16 through torch (the copy's or the block's rounded rows), summed in fp32."""
 
     def __init__(self, queries: np.ndarray, gal: PreparedGallery, precision: str, use_copy: bool) -> None:
         self.gal, self.precision, self.queries = gal, precision, queries
@@ -412,7 +412,7 @@ def _scan(queries: np.ndarray, gal: PreparedGallery, k: int, precision: str, cer
             merged = np.concatenate([best, lower], axis=1)
             best = np.partition(merged, merged.shape[1] - k, axis=1)[:, -k:]
             thr = _threshold(best.min(axis=1), a_b, bound_b)
-            # an all-negative group's maximum is below 0 (above every positive threshold)
+            # upper bounds of the maxima: an all-negative group's is below 0, so below any positive threshold
             upper = lower if thr.min() > 0 else np.maximum(lower, 0)
             qi, gj = np.divmod(np.flatnonzero(upper >= thr[:, None]), groups)
             if max_groups is not None and len(qi):
@@ -582,15 +582,6 @@ def exact_search(queries: np.ndarray, gallery: np.ndarray | Sequence[np.ndarray]
     if stats is not None:
         stats.update(info)
     return scores, rows
-
-
-def working_memory_bytes(n_queries: int, query_batch: int | None = None, gallery_block: int | None = None) -> int:
-    """Bytes of scratch memory ``exact_search`` needs beyond its inputs and outputs, an upper bound: one
-    fp32 score tile plus the kept groups (at most ``DEFAULT_MAX_CANDIDATES`` groups of ``GROUP`` scores
-    and their indices per query). A memory-mapped gallery adds at most one block of resident pages
-    (``MAX_BLOCK_BYTES``); the reduced copy of an ``ExactIndex`` adds 2 bytes per gallery value."""
-    qb = min(n_queries, query_batch or DEFAULT_QUERY_BATCH)
-    return 4 * qb * (gallery_block or DEFAULT_GALLERY_BLOCK) + qb * DEFAULT_MAX_CANDIDATES * (4 * GROUP + 32)
 
 
 class ExactOptions(Options):
