@@ -6,8 +6,8 @@ How a search runs (``exact_search``):
    (``resolve_precision``): fp32 through numpy, the answer itself, exact to the standard of FAISS's
    IndexFlatIP and of the official GeoText-1652 evaluation (fp32 sums: a score is within
    ``d 2^-24 |q| |g|`` of the true product, and BLAS may round two equal rows differently in the last
-   bit); a BLAS matrix product for a batch, row-wise dot products on the calling thread for one or two
-   queries (``_fp32_scores``: a threaded BLAS call would wait for busy cores). A gallery big enough to be bound by memory (``REDUCED_MIN_VALUES``) keeps a reduced copy
+   bit); one or two queries in row chunks small enough for BLAS to run on the calling thread
+   (``_fp32_scores``: a threaded call for so little work waits for busy cores). A gallery big enough to be bound by memory (``REDUCED_MIN_VALUES``) keeps a reduced copy
    beside its fp32 rows (``prepare_gallery``): bf16 where the CPU multiplies bf16 natively (AMX /
    AVX-512-BF16 through torch's oneDNN; every batch is scanned in it, one query as ``DIAG_ROWS``
    block-diagonal copies, a matrix product and not the matrix-vector one oneDNN runs far below AMX
@@ -89,6 +89,8 @@ DIRECT_ROWS = 2048
 SORT_SCORES = 512  # up to this many, a full sort costs less than the partition's extra steps
 # A mask allowing at most 1/GATHER_FRACTION of the rows gathers them; a denser one masks the scores.
 GATHER_FRACTION = 8
+# OpenBLAS multiplies on the calling thread up to this many multiply-adds (its default threading threshold).
+SERIAL_MACS = 1 << 18
 # Bytes of gathered fp32 rows re-scored per chunk: they stay in the cache while they are summed.
 RESCORE_BYTES = 2 << 20
 # fp32 gallery blocks are at most this many bytes (the resident bound of a memory-mapped search).
@@ -313,13 +315,13 @@ def _segments(gal: PreparedGallery, block: int, use_copy: bool) -> list[tuple[in
 
 
 def _fp32_scores(queries: np.ndarray, rows: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
-    """``queries @ rows.T`` in fp32: a BLAS matrix product, or for at most ``FEW_QUERIES`` queries row-wise dot
-    products on this thread (as FAISS's one-query scan): a threaded BLAS call waits for busy cores."""
-    if len(queries) > FEW_QUERIES:
-        return np.matmul(queries, rows.T, out=out)
+    """``queries @ rows.T`` in fp32 through numpy's BLAS; for at most ``FEW_QUERIES`` queries in row chunks
+    of at most ``SERIAL_MACS`` multiply-adds, which OpenBLAS runs on the calling thread (as FAISS runs one
+    query): a threaded call for so little work waits for busy cores."""
     out = np.empty((len(queries), len(rows)), dtype=np.float32) if out is None else out
-    for i, query in enumerate(queries):
-        np.vecdot(rows, query, out=out[i])
+    step = len(rows) if len(queries) > FEW_QUERIES else max(1, SERIAL_MACS // (len(queries) * max(1, rows.shape[1])))
+    for start in range(0, len(rows), step):
+        np.matmul(queries, rows[start:start + step].T, out=out[:, start:start + step])
     return out
 
 
