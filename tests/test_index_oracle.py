@@ -262,4 +262,5 @@ def test_cli_index_check_recall(tmp_path):
     assert "faiss-ivf recall@10 vs exact" in result.output and "'nprobe': 2" in result.output
     bad = CliRunner().invoke(app, ["index", "--data", str(folder), "--encoder", "oracle-raw", "--ef-search", "5",
                                    "--cache-dir", str(tmp_path / "cache")])
-    assert bad.exit_code != 0
+    # a DataError naming the flag (``cgrs.cli.main`` prints it as one line and exits 2)
+    assert isinstance(bad.exception, DataError) and "--ef-search" in str(bad.exception)
