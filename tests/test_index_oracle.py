@@ -19,7 +19,7 @@ from cgrs.data.dataset import GalleryImage
 from cgrs.encoders import ENCODERS, DualEncoder, l2_normalize
 from cgrs.errors import DataError
 from cgrs.index import INDEXES, ExactIndex, build_cached, check_recall, exact_search, recall_at_k
-from cgrs.index.faiss_index import default_nlist, hnsw_params, ivf_params, search_options
+from cgrs.index.faiss_index import default_nlist, hnsw_params, ivf_params
 from cgrs.pipeline import Pipeline, PipelineConfig
 
 K = 10
@@ -193,10 +193,6 @@ def test_default_parameters_follow_gallery_size():
     assert large["train_size"] <= 64 * large["nlist"]
     assert hnsw_params(1_000_000)["ef_construction"] <= hnsw_params(50_000)["ef_construction"]
     assert hnsw_params(5_000_000)["ef_search"] >= hnsw_params(50_000)["ef_search"]
-    assert search_options("faiss-ivf", nprobe=4) == {"nprobe": 4}
-    assert search_options("faiss-hnsw", ef_search=99) == {"ef_search": 99}
-    with pytest.raises(DataError, match="nprobe"):
-        search_options("exact", nprobe=4)
 
 
 def test_search_knobs_change_after_build(data):
@@ -257,10 +253,10 @@ def test_cli_index_check_recall(tmp_path):
     for image in _demo(25):
         (folder / image.path.name).write_bytes(image.path.read_bytes())
     result = CliRunner().invoke(app, ["index", "--data", str(folder), "--encoder", "oracle-raw", "--index", "faiss-ivf",
-                                      "--nprobe", "2", "--cache-dir", str(tmp_path / "cache"), "--check-recall"])
+                                      "--set", "index_options.nprobe=2", "--cache-dir", str(tmp_path / "cache"), "--check-recall"])
     assert result.exit_code == 0, result.output
     assert "faiss-ivf recall@10 vs exact" in result.output and "'nprobe': 2" in result.output
-    bad = CliRunner().invoke(app, ["index", "--data", str(folder), "--encoder", "oracle-raw", "--ef-search", "5",
-                                   "--cache-dir", str(tmp_path / "cache")])
-    # a DataError naming the flag (``cgrs.cli.main`` prints it as one line and exits 2)
-    assert isinstance(bad.exception, DataError) and "--ef-search" in str(bad.exception)
+    bad = CliRunner().invoke(app, ["index", "--data", str(folder), "--encoder", "oracle-raw",
+                                   "--set", "index_options.ef_search=5", "--cache-dir", str(tmp_path / "cache")])
+    # a DataError naming the option the exact index lacks (``cgrs.cli.main``: one line, exit 2)
+    assert isinstance(bad.exception, DataError) and "ef_search" in str(bad.exception)

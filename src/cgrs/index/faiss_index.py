@@ -261,21 +261,3 @@ class FaissIVF(_FaissIndex):
     def describe(self) -> dict:
         return {"name": self.name, "size": self.size, "nlist": self.nlist, "nprobe": self.nprobe,
                 "train_size": self.train_size}
-
-
-def search_options(index: str, nprobe: int | None = None, ef_search: int | None = None) -> dict:
-    """Index options for the search-time knobs of ``index`` (``nprobe`` for IVF, ``ef_search`` for HNSW);
-    a knob the index does not have is an error naming it."""
-    from ..errors import DataError
-
-    name = index.partition(":")[0]
-    options: dict = {}
-    if nprobe is not None:
-        if name != "faiss-ivf":
-            raise DataError(f"--nprobe applies to faiss-ivf, not {index!r}")
-        options["nprobe"] = int(nprobe)
-    if ef_search is not None:
-        if name != "faiss-hnsw":
-            raise DataError(f"--ef-search applies to faiss-hnsw, not {index!r}")
-        options["ef_search"] = int(ef_search)
-    return options
