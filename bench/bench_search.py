@@ -87,7 +87,7 @@ def methods_for(gallery: np.ndarray):
         exact32.build(gallery)
         methods["cgrs exact fp32"] = lambda q: exact32.search(q, K)[1]
     single_only = {}
-    if scan["1 query"] != "fp16":  # where auto scans one query otherwise (native bf16): the fp16 copy beside it
+    if scan["1 query"] == "bf16":  # where auto scans one query in bf16 (native): the fp16 copy beside it
         exact16 = ExactIndex(precision="fp16")
         exact16.build(gallery)
         single_only["cgrs exact fp16 copy (one query only)"] = lambda q: exact16.search(q, K)[1]
