@@ -517,9 +517,10 @@ def exact_search(queries: np.ndarray, gallery: np.ndarray | Sequence[np.ndarray]
     ``release`` (default on): hand back the pages of memory-mapped blocks after use; ``precision``:
     ``auto`` | ``bf16`` | ``fp16`` | ``fp32`` (``resolve_precision``); ``max_candidates``: groups of
     ``GROUP`` rows a query may keep before it falls back; ``stats``: a dict receiving the precision used,
-    how many queries fell back (``fallback_fp32``, ``fallback_alone``) and how a mask applied (``mask``); ``direct_scores``: searches of
-    at most this many (query, row) pairs select from the whole score matrix (default ``DIRECT_SCORES``;
-    0: never); ``mask``: None or one boolean per gallery row, True where the row may be returned.
+    how many queries fell back (``fallback_fp32``, ``fallback_alone``) and how a mask applied (``mask``);
+    ``direct_scores``: searches of at most this many (query, row) pairs select from the whole score
+    matrix (default ``DIRECT_SCORES``; 0: never); ``mask``: None or one boolean per gallery row, True
+    where the row may be returned.
     Returns (scores, rows), each (n_queries, min(k, allowed rows)), best first, equal scores the higher
     row first; rows count across the shards in order. Example::
 
