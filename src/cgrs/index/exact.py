@@ -7,8 +7,9 @@ How a search runs (``exact_search``):
    IndexFlatIP and of the official GeoText-1652 evaluation (fp32 sums: a score is within
    ``d 2^-24 |q| |g|`` of the true product, and BLAS may round two equal rows differently in the last
    bit); one or two queries in row chunks small enough for BLAS to run on the calling thread
-   (``_fp32_scores``: a threaded call for so little work waits for busy cores). A gallery big enough to be bound by memory (``REDUCED_MIN_VALUES``) keeps a reduced copy
-   beside its fp32 rows (``prepare_gallery``): bf16 where the CPU multiplies bf16 natively (AMX /
+   (``_fp32_scores``: a threaded call for so little work waits for busy cores). A gallery big enough
+   to be bound by memory (``REDUCED_MIN_VALUES``) keeps a reduced copy beside its fp32 rows
+   (``prepare_gallery``): bf16 where the CPU multiplies bf16 natively (AMX /
    AVX-512-BF16 through torch's oneDNN; every batch is scanned in it, one query as ``DIAG_ROWS``
    block-diagonal copies, a matrix product and not the matrix-vector one oneDNN runs far below AMX
    speed), else fp16, scanned only by one or two queries (matrix-vector products over half the bytes).
@@ -557,7 +558,7 @@ def exact_search(queries: np.ndarray, gallery: np.ndarray | Sequence[np.ndarray]
         gal = prepare_gallery(gal.shards, scan, keep_scan=False, release=release)
     if scan == "fp16" and max(1, gal.max_scan_norm) * float(np.linalg.norm(queries, axis=1).max()) > 2.0 ** 15:
         scan = "fp32"  # fp16 would overflow
-    info = {"precision": scan, "fallback_fp32": 0, "fallback_alone": 0, "mask": "scores" if allowed is not None else None}
+    info = {"precision": scan, "fallback_fp32": 0, "fallback_alone": 0, "mask": None if allowed is None else "scores"}
     if stats is not None:
         stats.update(info)
     if not certify and allowed is None and gal.total <= DIRECT_ROWS and \
