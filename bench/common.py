@@ -22,14 +22,9 @@ def ucm_split_args(description: str | None):
 
 
 def machine() -> str:
-    cpu = platform.processor() or "unknown CPU"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+    from cgrs.cpu import cpu_info
+
+    cpu = cpu_info().model
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     return f"{os.cpu_count()} cores ({cpu}), Python {platform.python_version()}, load average {load:.2f} at start"
 
