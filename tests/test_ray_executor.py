@@ -198,10 +198,10 @@ def test_duplicated_batches_commit_once(tmp_path, monkeypatch):
         yield batch  # the duplicate
 
     monkeypatch.setattr(executor, "_run", fake_run)
-    report = executor.caption(pipe, images)
+    report = executor.caption(pipe.config, cap, pipe.caption_store, images)
     assert report.captioned == 6 and report.failed == 0
     assert pipe.caption_store.count(cap.id) == 6
-    assert executor.embed(pipe, images) == 6
+    assert executor.embed(pipe.config, lambda: pipe.encoder, pipe.embedding_store, images) == 6
     keys_files = list(pipe.embedding_store.dir.glob("shard-*.keys"))
     assert sum(len(f.read_text().split()) for f in keys_files) == 6
 
@@ -369,14 +369,14 @@ def test_cli_index_and_caption_ray_match_local(ray_cluster, tmp_path):
         from cgrs.errors import UnknownBackendError
 
         result = runner.invoke(app, ["index", *encoder_flags, "--data", str(gallery), "--cache-dir", str(tmp_path / "x"),
-                                     "--executor", "ray", "--ray-address", address])
+                                     "--executor", "ray", "--set", f"executor_options.ray_address={address}"])
         assert isinstance(result.exception, UnknownBackendError) and "ray-test" in str(result.exception)
     for executor in ("local", "ray"):
         common = ["--data", str(gallery), "--cache-dir", str(tmp_path / executor), "--executor", executor,
                   "--config", str(config_file)]
         if executor == "ray":
-            common += ["--ray-address", address]
-        result = runner.invoke(app, ["index", "--batch-size", "4", *encoder_flags, *common])
+            common += ["--set", f"executor_options.ray_address={address}"]
+        result = runner.invoke(app, ["index", "--set", "image_batch_size=4", *encoder_flags, *common])
         assert result.exit_code == 0, result.output
         assert f"by executor {executor}" in result.output
         result = runner.invoke(app, ["caption", "--gallery-only", *encoder_flags, *captioner_flags, *common])

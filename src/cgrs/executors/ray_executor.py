@@ -226,8 +226,8 @@ class RayExecutor(Executor):
 
     name = "ray"
 
-    def __init__(self, **options: Any) -> None:
-        self.options = validate_options(RayOptions, options, "executor 'ray'")
+    def __init__(self, **values: Any) -> None:  # not ``options``: the registry would pass the model positionally
+        self.options = validate_options(RayOptions, values, "executor 'ray'")
 
     # cluster --------------------------------------------------------------------------------------------
     def connect(self):
