@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import Any, Mapping
 
 import torch
+from torch._weights_only_unpickler import _get_allowed_globals
 
 from ...errors import ModelLoadError
 from ...io import atomic_write
@@ -39,38 +40,25 @@ TRUST_HINT = ("to unpickle it with weights_only=False, only if the file comes fr
               "[rescorer_options]; cgrs train: --set trust_checkpoint=true)")
 
 
+def _keep_nothing(self: Any, *args: Any, **kwargs: Any) -> None:
+    """``__setstate__`` (and ``__init__``) of the stand-ins: comments, line numbers, formatting are dropped."""
+
+
 class _YamlMap(dict):
-    def __setstate__(self, state: Any) -> None:  # comments, line numbers, formatting: dropped
-        pass
+    __setstate__ = _keep_nothing
 
 
 class _YamlSeq(list):
-    def __setstate__(self, state: Any) -> None:
-        pass
+    __setstate__ = _keep_nothing
 
 
-class _YamlFloat(float):
-    def __new__(cls, *args: Any, **kwargs: Any) -> _YamlFloat:
-        return super().__new__(cls, *args[:1])
-
-    def __setstate__(self, state: Any) -> None:
-        pass
+def _scalar(base: type) -> type:
+    """A ``base`` subclass standing in for ruamel's scalars, which pickle extra constructor arguments."""
+    return type(f"_Yaml{base.__name__.title()}", (base,), {"__module__": __name__, "__setstate__": _keep_nothing,
+                                                          "__new__": lambda cls, *args, **kwargs: base.__new__(cls, *args[:1])})
 
 
-class _YamlInt(int):
-    def __new__(cls, *args: Any, **kwargs: Any) -> _YamlInt:
-        return super().__new__(cls, *args[:1])
-
-    def __setstate__(self, state: Any) -> None:
-        pass
-
-
-class _YamlStr(str):
-    def __new__(cls, *args: Any, **kwargs: Any) -> _YamlStr:
-        return super().__new__(cls, *args[:1])
-
-    def __setstate__(self, state: Any) -> None:
-        pass
+_YamlFloat, _YamlInt, _YamlStr = _scalar(float), _scalar(int), _scalar(str)
 
 
 class _YamlInert:
@@ -79,51 +67,23 @@ class _YamlInert:
     def __new__(cls, *args: Any, **kwargs: Any) -> _YamlInert:
         return object.__new__(cls)
 
-    def __init__(self, *args: Any, **kwargs: Any) -> None:
-        pass
-
-    def __setstate__(self, state: Any) -> None:
-        pass
+    __init__ = __setstate__ = _keep_nothing
 
 
-def _ruamel_stand_ins() -> dict[str, type]:
-    names: dict[str, type] = {}
-    for name in ("CommentedMap", "CommentedOrderedMap", "CommentedKeyMap"):
-        names[f"ruamel.yaml.comments.{name}"] = _YamlMap
-    for name in ("CommentedSeq", "CommentedKeySeq", "CommentedSet"):
-        names[f"ruamel.yaml.comments.{name}"] = _YamlSeq
-    for name in ("ScalarFloat", "ExponentialFloat", "ExponentialCapsFloat"):
-        names[f"ruamel.yaml.scalarfloat.{name}"] = _YamlFloat
-    for name in ("ScalarInt", "BinaryInt", "OctalInt", "HexInt", "HexCapsInt", "DecimalInt"):
-        names[f"ruamel.yaml.scalarint.{name}"] = _YamlInt
-    names["ruamel.yaml.scalarbool.ScalarBoolean"] = _YamlInt
-    for name in ("ScalarString", "LiteralScalarString", "FoldedScalarString", "SingleQuotedScalarString",
-                 "DoubleQuotedScalarString", "PlainScalarString"):
-        names[f"ruamel.yaml.scalarstring.{name}"] = _YamlStr
-    for qual in ("comments.Comment", "comments.Format", "comments.LineCol", "comments.Tag", "comments.TaggedScalar",
-                 "anchor.Anchor", "tokens.CommentToken", "error.FileMark", "error.StringMark", "error.StreamMark",
-                 "error.CommentMark", "tag.Tag"):
-        names[f"ruamel.yaml.{qual}"] = type(qual.split(".")[1], (_YamlInert,), {"__module__": __name__})
-    return names
-
-
-STAND_INS = _ruamel_stand_ins()
-
-
-def _torch_allowed_globals() -> dict[str, Any]:
-    try:
-        from torch._weights_only_unpickler import _get_allowed_globals
-
-        return dict(_get_allowed_globals())
-    except Exception:  # a torch without the helper: the few globals a state dict needs
-        import collections
-
-        allowed: dict[str, Any] = {"collections.OrderedDict": collections.OrderedDict, "torch.Size": torch.Size,
-                                   "builtins.set": set, "builtins.frozenset": frozenset}
-        for name in ("_rebuild_tensor_v2", "_rebuild_parameter", "_rebuild_parameter_with_state"):
-            if hasattr(torch._utils, name):
-                allowed[f"torch._utils.{name}"] = getattr(torch._utils, name)
-        return allowed
+_RUAMEL = {  # stand-in -> the ruamel.yaml names it replaces
+    _YamlMap: "comments.CommentedMap comments.CommentedOrderedMap comments.CommentedKeyMap",
+    _YamlSeq: "comments.CommentedSeq comments.CommentedKeySeq comments.CommentedSet",
+    _YamlFloat: "scalarfloat.ScalarFloat scalarfloat.ExponentialFloat scalarfloat.ExponentialCapsFloat",
+    _YamlInt: "scalarint.ScalarInt scalarint.BinaryInt scalarint.OctalInt scalarint.HexInt scalarint.HexCapsInt "
+              "scalarint.DecimalInt scalarbool.ScalarBoolean",
+    _YamlStr: "scalarstring.ScalarString scalarstring.LiteralScalarString scalarstring.FoldedScalarString "
+              "scalarstring.SingleQuotedScalarString scalarstring.DoubleQuotedScalarString scalarstring.PlainScalarString",
+    _YamlInert: "comments.Comment comments.Format comments.LineCol comments.Tag comments.TaggedScalar anchor.Anchor "
+                "tokens.CommentToken error.FileMark error.StringMark error.StreamMark error.CommentMark tag.Tag",
+}
+# one inert class per name (named like ruamel's); the containers and scalars are shared
+STAND_INS = {f"ruamel.yaml.{qual}": type(qual.split(".")[1], (cls,), {"__module__": __name__}) if cls is _YamlInert else cls
+             for cls, quals in _RUAMEL.items() for qual in quals.split()}
 
 
 class RefusedGlobal(pickle.UnpicklingError):
@@ -147,7 +107,7 @@ class _RestrictedUnpickler(pickle.Unpickler):
 
 def _restricted_pickle_module() -> types.ModuleType:
     module = types.ModuleType("cgrs_restricted_pickle")
-    _RestrictedUnpickler.allowed = _torch_allowed_globals()
+    _RestrictedUnpickler.allowed = dict(_get_allowed_globals())   # torch's own weights-only allow-list
     module.Unpickler = _RestrictedUnpickler
     module.load = lambda file, **kw: _RestrictedUnpickler(file, **kw).load()
     module.__dict__["UnpicklingError"] = pickle.UnpicklingError
@@ -175,19 +135,14 @@ def read_file(path: str | Path, trust_checkpoint: bool = False) -> Any:
     file = Path(path)
     if not file.is_file():
         raise ModelLoadError(f"GeoText checkpoint not found: {file}")
-    if trust_checkpoint:
-        try:
+    try:
+        if trust_checkpoint:
             return torch.load(file, map_location="cpu", weights_only=False)
-        except Exception as exc:
-            raise ModelLoadError(f"cannot read checkpoint {file}: {exc}") from exc
-    try:
-        with torch.serialization.safe_globals([(cls, name) for name, cls in STAND_INS.items()]):
-            return torch.load(file, map_location="cpu", weights_only=True)
-    except pickle.UnpicklingError:
-        pass  # e.g. a ruamel CommentedSeq in the config: try the restricted unpickler
-    except Exception as exc:
-        raise ModelLoadError(f"cannot read checkpoint {file}: {exc}") from exc
-    try:
+        try:
+            with torch.serialization.safe_globals([(cls, name) for name, cls in STAND_INS.items()]):
+                return torch.load(file, map_location="cpu", weights_only=True)
+        except pickle.UnpicklingError:
+            pass  # e.g. a ruamel CommentedSeq in the config: try the restricted unpickler
         return torch.load(file, map_location="cpu", weights_only=False, pickle_module=_restricted_pickle_module())
     except RefusedGlobal as exc:
         raise ModelLoadError(
@@ -233,9 +188,9 @@ def load_checkpoint(path: str | Path, trust_checkpoint: bool = False) -> Checkpo
     return Checkpoint(state, geotext_config, config, extra)
 
 
-def check_state_dict(model: torch.nn.Module, state: Mapping[str, torch.Tensor], source: str = "checkpoint") -> list[str]:
-    """Raise ModelLoadError naming every mismatch with ``model``; returns the derived buffers the
-    state dict lacks (rebuilt by construction, so the load is still exact)."""
+def load_into(model: torch.nn.Module, state: Mapping[str, torch.Tensor], source: str = "checkpoint") -> None:
+    """Load exactly: every parameter and buffer present with its shape (strict), except the derived buffers
+    (rebuilt by construction, so the load is still exact); a ModelLoadError names every mismatch."""
     expected = model.state_dict()
     missing = [k for k in expected if k not in state]
     unexpected = [k for k in state if k not in expected]
@@ -252,12 +207,6 @@ def check_state_dict(model: torch.nn.Module, state: Mapping[str, torch.Tensor], 
         if shapes:
             parts.append(f"{len(shapes)} shape mismatches (e.g. {'; '.join(shapes[:3])})")
         raise ModelLoadError(f"{source} does not match the GeoText-1652 architecture: {'; '.join(parts)}")
-    return derived
-
-
-def load_into(model: torch.nn.Module, state: Mapping[str, torch.Tensor], source: str = "checkpoint") -> None:
-    """Load exactly: every parameter and buffer present with its shape (strict), except derived buffers."""
-    derived = check_state_dict(model, state, source)
     model.load_state_dict(state, strict=not derived)
 
 

@@ -7,6 +7,7 @@ architecture at toy width, for tests and CPU smoke runs.
 
 from __future__ import annotations
 
+import json
 from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
@@ -111,29 +112,17 @@ class GeoTextConfig:
         )
 
     def to_dict(self) -> dict[str, Any]:
-        """Plain JSON types only, so a checkpoint carrying it loads with ``weights_only=True``."""
-        data = asdict(self)
-        for key in ("image_mean", "image_std"):
-            data[key] = list(data[key])
-        for key in ("depths", "num_heads"):
-            data["vision"][key] = list(data["vision"][key])
-        return data
+        """Plain JSON types only (tuples as lists), so a checkpoint carrying it loads with ``weights_only=True``."""
+        return json.loads(json.dumps(asdict(self)))
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> GeoTextConfig:
         def pick(kind, values: dict[str, Any]):
-            known = {f.name for f in fields(kind)}
-            unknown = sorted(set(values) - known)
+            unknown = sorted(set(values) - {f.name for f in fields(kind)})
             if unknown:
                 raise ValueError(f"unknown {kind.__name__} fields: {', '.join(unknown)}")
             return kind(**values)
 
-        data = dict(data)
-        vision = pick(SwinConfig, dict(data.pop("vision", {})))
-        text = pick(TextConfig, dict(data.pop("text", {})))
-        for key in ("image_mean", "image_std"):
-            if key in data:
-                data[key] = tuple(data[key])
-        config = pick(cls, data)
-        config.vision, config.text = vision, text
-        return config
+        data = {**data, "vision": pick(SwinConfig, data.get("vision", {})), "text": pick(TextConfig, data.get("text", {}))}
+        data.update({key: tuple(data[key]) for key in ("image_mean", "image_std") if key in data})
+        return pick(cls, data)

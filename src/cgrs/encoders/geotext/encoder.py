@@ -37,11 +37,6 @@ def resolve_device(device: str | None) -> str:
     return device
 
 
-def fingerprint(path: Path) -> str:
-    """Path plus the content digest of the checkpoint (``cgrs.fingerprint``): retrained weights get a new id."""
-    return f"{path.resolve()}@{weights_fingerprint(path, length=12)}"
-
-
 def resolve_config(config: str | GeoTextConfig | dict | None, from_file: GeoTextConfig | None) -> GeoTextConfig:
     """The architecture: an explicit ``config`` ("official", "tiny", a JSON path or dict) wins, then the
     checkpoint's own ``geotext_config``, then the official one."""
@@ -51,10 +46,8 @@ def resolve_config(config: str | GeoTextConfig | dict | None, from_file: GeoText
         return GeoTextConfig.from_dict(config)
     if config in (None, ""):
         return from_file or GeoTextConfig.official()
-    if config == "official":
-        return GeoTextConfig.official()
-    if config == "tiny":
-        return GeoTextConfig.tiny()
+    if config in ("official", "tiny"):
+        return getattr(GeoTextConfig, config)()
     file = Path(config)
     try:
         return GeoTextConfig.from_dict(json.loads(file.read_text(encoding="utf-8")))
@@ -99,7 +92,8 @@ class GeoTextRuntime:
                                  f"{self.config.text.vocab_size}-word vocabulary")
         self.transform = ImageTransform(self.config.image_res, self.config.image_mean, self.config.image_std)
         arch = hashlib.sha256(json.dumps(self.config.to_dict(), sort_keys=True).encode()).hexdigest()[:8]
-        self.weights = fingerprint(self.path)   # hashed once; the encoder and the rescorer ids share it
+        # path plus the content digest: retrained weights get a new id; hashed once, the encoder and rescorer share it
+        self.weights = f"{self.path.resolve()}@{weights_fingerprint(self.path, length=12)}"
         self.id = f"geotext:{self.weights}:{arch}"
 
     def clean(self, texts: Sequence[str]) -> list[str]:
@@ -151,23 +145,18 @@ class GeoTextEncoder(DualEncoder):
         self.image_batch_size = image_batch_size
         self.text_batch_size = text_batch_size
 
+    def _batched(self, items: Sequence, size: int, features) -> np.ndarray:
+        with self.runtime.torch.inference_mode():
+            out = [features(items[start:start + size]).float().cpu().numpy() for start in range(0, len(items), size)]
+        return np.concatenate(out) if out else np.zeros((0, self.dim), np.float32)
+
     def encode_images(self, images: Sequence[Image.Image]) -> np.ndarray:
         rt = self.runtime
-        out = []
-        with rt.torch.inference_mode():
-            for start in range(0, len(images), self.image_batch_size):
-                tokens = rt.model.embed_image(rt.pixels(images[start:start + self.image_batch_size]))
-                out.append(rt.model.image_feat(tokens).float().cpu().numpy())
-        return np.concatenate(out) if out else np.zeros((0, self.dim), np.float32)
+        return self._batched(images, self.image_batch_size, lambda b: rt.model.image_feat(rt.model.embed_image(rt.pixels(b))))
 
     def encode_texts(self, texts: Sequence[str]) -> np.ndarray:
         rt = self.runtime
-        out = []
-        with rt.torch.inference_mode():
-            for start in range(0, len(texts), self.text_batch_size):
-                ids, mask = rt.tokenize(texts[start:start + self.text_batch_size])
-                out.append(rt.model.text_feat(rt.model.embed_text(ids, mask)).float().cpu().numpy())
-        return np.concatenate(out) if out else np.zeros((0, self.dim), np.float32)
+        return self._batched(texts, self.text_batch_size, lambda b: rt.model.text_feat(rt.model.embed_text(*rt.tokenize(b))))
 
     def rescorer(self, batch_size: int = 64, token_cache: int = 512) -> GeoTextRescorer:
         """The ITM rescorer on the same loaded weights."""
@@ -201,32 +190,28 @@ class GeoTextRescorer(Rescorer):
         return rt.torch.cat(parts)
 
     def image_tokens(self, images: Sequence[Image.Image]):
-        """(n, 1 + grid**2, width) tokens on the device, from the cache where possible."""
+        """(n, 1 + grid**2, width) tokens on the device (n >= 1), from the cache where possible."""
         rt = self.runtime
-        if not images:
-            return None
         with rt.torch.inference_mode():
             if self.token_cache <= 0:
                 return self._embed(images)
             keys = [self._key(image) for image in images]
-            first = {key: i for i, key in reversed(list(enumerate(keys)))}
-            unique = list(dict.fromkeys(keys))
-            missing = [key for key in unique if key not in self._cache]
-            if missing:
-                fresh = self._embed([images[first[key]] for key in missing])
-                for n, key in enumerate(missing):
-                    self._cache[key] = fresh[n].clone()   # not a view: the batch tensor can go
+            first = dict(zip(reversed(keys), reversed(images)))      # each key's first image
+            missing = [key for key in dict.fromkeys(keys) if key not in self._cache]
+            if missing:   # clones, not views: the batch tensor can go
+                self._cache.update((key, t.clone()) for key, t in zip(missing, self._embed([first[k] for k in missing])))
             tokens = rt.torch.stack([self._cache[key] for key in keys])
-            for key in unique:
+            for key in dict.fromkeys(keys):
                 self._cache.move_to_end(key)
             while len(self._cache) > self.token_cache:
                 self._cache.popitem(last=False)
             return tokens
 
-    def rescore_tokens(self, query: str, tokens) -> np.ndarray:
+    def rescore(self, query: str, images: Sequence[Image.Image]) -> np.ndarray:
         rt = self.runtime
-        if tokens is None or len(tokens) == 0:
+        if not images:
             return np.zeros(0, np.float32)
+        tokens = self.image_tokens(images)
         with rt.torch.inference_mode():
             ids, mask = rt.tokenize([query])
             text = rt.model.embed_text(ids, mask)
@@ -238,30 +223,27 @@ class GeoTextRescorer(Rescorer):
                 scores.append(logits[:, 1].float().cpu())
         return rt.torch.cat(scores).numpy()
 
-    def rescore(self, query: str, images: Sequence[Image.Image]) -> np.ndarray:
-        return self.rescore_tokens(query, self.image_tokens(images))
 
-
-class GeoTextOptions(Options):
-    """Options of ``geotext:<checkpoint>`` (and, with ``GeoTextRescorerOptions``, ``geotext-itm``)."""
+class _RuntimeOptions(Options):
+    """The loaded model's options, shared by ``geotext`` and ``geotext-itm`` (``GeoTextRuntime``)."""
 
     tokenizer: str | None = None         # BERT tokenizer folder or hub id (default bert-base-uncased)
     device: str | None = None
     fp16: bool | None = None             # default: on for CUDA
     config: str | dict | None = None     # official | tiny | a JSON path or table (default: the checkpoint's)
     trust_checkpoint: bool = False
+
+
+class GeoTextOptions(_RuntimeOptions):
+    """Options of ``geotext:<checkpoint>``."""
+
     image_batch_size: int = Field(32, ge=1)
     text_batch_size: int = Field(128, ge=1)
 
 
-class GeoTextRescorerOptions(Options):
+class GeoTextRescorerOptions(_RuntimeOptions):
     """Options of ``geotext-itm:<checkpoint>``."""
 
-    tokenizer: str | None = None
-    device: str | None = None
-    fp16: bool | None = None
-    config: str | dict | None = None
-    trust_checkpoint: bool = False
     batch_size: int = Field(64, ge=1)    # candidates through the fusion layers at once
     token_cache: int = Field(512, ge=0)  # images whose tokens stay on the device (0: off)
 

@@ -67,10 +67,12 @@ class BertSelfAttention(nn.Module):
         return out.transpose(1, 2).reshape(b, n, -1)
 
 
-class BertSelfOutput(nn.Module):
-    def __init__(self, config: TextConfig) -> None:
+class BertOutput(nn.Module):
+    """``LayerNorm(dropout(dense(h)) + residual)``: after the attention (``in_dim`` hidden) and the feed-forward."""
+
+    def __init__(self, config: TextConfig, in_dim: int) -> None:
         super().__init__()
-        self.dense = nn.Linear(config.hidden_size, config.hidden_size)
+        self.dense = nn.Linear(in_dim, config.hidden_size)
         self.LayerNorm = nn.LayerNorm(config.hidden_size, eps=config.layer_norm_eps)
         self.dropout = nn.Dropout(config.hidden_dropout_prob)
 
@@ -82,7 +84,7 @@ class BertAttention(nn.Module):
     def __init__(self, config: TextConfig, kv_width: int) -> None:
         super().__init__()
         self.self = BertSelfAttention(config, kv_width)
-        self.output = BertSelfOutput(config)
+        self.output = BertOutput(config, config.hidden_size)
 
     def forward(self, x: torch.Tensor, mask: torch.Tensor | None, context: torch.Tensor | None = None) -> torch.Tensor:
         return self.output(self.self(x, mask, context), x)
@@ -97,17 +99,6 @@ class BertIntermediate(nn.Module):
         return F.gelu(self.dense(x))
 
 
-class BertOutput(nn.Module):
-    def __init__(self, config: TextConfig) -> None:
-        super().__init__()
-        self.dense = nn.Linear(config.intermediate_size, config.hidden_size)
-        self.LayerNorm = nn.LayerNorm(config.hidden_size, eps=config.layer_norm_eps)
-        self.dropout = nn.Dropout(config.hidden_dropout_prob)
-
-    def forward(self, h: torch.Tensor, residual: torch.Tensor) -> torch.Tensor:
-        return self.LayerNorm(self.dropout(self.dense(h)) + residual)
-
-
 class BertLayer(nn.Module):
     def __init__(self, config: TextConfig, index: int, encoder_width: int) -> None:
         super().__init__()
@@ -116,7 +107,7 @@ class BertLayer(nn.Module):
         if self.has_cross_attention:
             self.crossattention = BertAttention(config, encoder_width)
         self.intermediate = BertIntermediate(config)
-        self.output = BertOutput(config)
+        self.output = BertOutput(config, config.intermediate_size)
 
     def forward(self, x: torch.Tensor, mask: torch.Tensor | None, image: torch.Tensor | None,
                 image_mask: torch.Tensor | None) -> torch.Tensor:
@@ -128,12 +119,6 @@ class BertLayer(nn.Module):
         return self.output(self.intermediate(x), x)
 
 
-class BertEncoder(nn.Module):
-    def __init__(self, config: TextConfig, encoder_width: int) -> None:
-        super().__init__()
-        self.layer = nn.ModuleList([BertLayer(config, i, encoder_width) for i in range(config.num_hidden_layers)])
-
-
 class FusionBert(nn.Module):
     """BERT (no pooler) with cross-attention in layers ``fusion_layer..``; see the module docstring."""
 
@@ -141,7 +126,9 @@ class FusionBert(nn.Module):
         super().__init__()
         self.config = config
         self.embeddings = BertEmbeddings(config)
-        self.encoder = BertEncoder(config, encoder_width)
+        # ``encoder.layer.i``, BERT's key layout
+        self.encoder = nn.ModuleDict({"layer": nn.ModuleList([BertLayer(config, i, encoder_width)
+                                                              for i in range(config.num_hidden_layers)])})
         self.apply(self._init)
 
     def _init(self, module: nn.Module) -> None:
@@ -163,12 +150,7 @@ class FusionBert(nn.Module):
         if mode not in spans:
             raise ValueError(f"mode {mode!r} is not one of {', '.join(spans)}")
         start, stop = spans[mode]
-        if encoder_embeds is not None:
-            x = encoder_embeds
-        elif input_ids is not None:
-            x = self.embeddings(input_ids)
-        else:
-            raise ValueError("give input_ids or encoder_embeds")
+        x = encoder_embeds if encoder_embeds is not None else self.embeddings(input_ids)
         if attention_mask is None:
             attention_mask = torch.ones(x.shape[:2], device=x.device)
         mask = additive_mask(attention_mask, x.dtype)
