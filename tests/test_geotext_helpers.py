@@ -81,9 +81,13 @@ def save_tiny_checkpoint(folder: Path, seed: int = 0) -> Path:
 
 
 def write_image(path: Path, seed: int, size: int = 40) -> Path:
-    from cgrs.training.geotext_data import make_train_image
+    """A small random-noise JPEG."""
+    import torch
+    from PIL import Image
 
-    make_train_image(path, size, seed)
+    pixels = torch.randint(0, 256, (size, size, 3), generator=torch.Generator().manual_seed(seed), dtype=torch.uint8)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    Image.fromarray(pixels.numpy()).save(path, quality=90)
     return path
 
 

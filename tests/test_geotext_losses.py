@@ -14,7 +14,6 @@ from cgrs.training.losses import (
     itc_loss,
     itm_loss_from_logits,
     matching_loss,
-    relation_class,
     relation_targets,
     sample_hard_negatives,
     spatial_loss,
@@ -98,8 +97,8 @@ def test_spatial_relation_classes_from_box_centres():
     h, v = relation_targets(a, b)
     # A left of B (dx < 0) -> 2; |dx| < w_A/2 -> 1 (centre); dx > 0 -> 0 ... as the official compute_rela
     assert h.tolist() == [2, 1, 0, 1] and v.tolist() == [1, 2, 0, 1]
-    assert relation_class(h, v).tolist() == [7, 5, 0, 4]
-    assert len(set(relation_class(torch.arange(3).repeat_interleave(3), torch.arange(3).repeat(3)).tolist())) == 9
+    assert (3 * h + v).tolist() == [7, 5, 0, 4]   # the 9-way class
+    assert len(set((3 * torch.arange(3).repeat_interleave(3) + torch.arange(3).repeat(3)).tolist())) == 9
 
 
 def test_spatial_loss_is_the_nine_class_cross_entropy():
@@ -108,7 +107,7 @@ def test_spatial_loss_is_the_nine_class_cross_entropy():
     assert spatial_loss_from_scores(uniform, h, v).item() == pytest.approx(math.log(9), abs=1e-6)
     scores = torch.tensor([[2.0, -1.0, 0.5, 0.0, 1.0, -2.0], [0.3, 0.1, 3.0, -1.0, 2.0, 0.0]])
     joint = (F.log_softmax(scores[:, :3], 1)[:, :, None] + F.log_softmax(scores[:, 3:], 1)[:, None, :]).reshape(2, 9)
-    nine_way = F.nll_loss(joint, relation_class(h, v))
+    nine_way = F.nll_loss(joint, 3 * h + v)
     assert spatial_loss_from_scores(scores, h, v).item() == pytest.approx(nine_way.item(), abs=1e-6)
 
 

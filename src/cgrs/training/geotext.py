@@ -39,8 +39,7 @@ from .losses import LossWeights, box_losses, itc_loss, matching_loss, spatial_lo
 
 Progress = Callable[[str, int, int], None]
 LAST = "checkpoint_last.pth"
-NO_DECAY = ("bias", "LayerNorm.bias", "LayerNorm.weight", "norm.bias", "norm.weight", "norm1.bias", "norm1.weight",
-            "norm2.bias", "norm2.weight")
+NO_DECAY = ("bias", "LayerNorm.weight", "norm.weight", "norm1.weight", "norm2.weight")   # substrings of the names
 
 
 @dataclass
@@ -126,12 +125,7 @@ def _dist_setup(requested: str | None) -> tuple[int, int, torch.device, bool]:
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
     local = int(os.environ.get("LOCAL_RANK", "0"))
-    if requested:
-        device = torch.device(requested)
-    elif torch.cuda.is_available():
-        device = torch.device(f"cuda:{local}")
-    else:
-        device = torch.device("cpu")
+    device = torch.device(requested or (f"cuda:{local}" if torch.cuda.is_available() else "cpu"))
     if device.type == "cuda":
         torch.cuda.set_device(device)
     created = world > 1 and not dist.is_initialized()
@@ -142,9 +136,7 @@ def _dist_setup(requested: str | None) -> tuple[int, int, torch.device, bool]:
 
 def _precision(mode: str, device: torch.device) -> torch.dtype | None:
     if mode == "auto":
-        if device.type != "cuda":
-            return None
-        return torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
+        return (torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16) if device.type == "cuda" else None
     choices = {"no": None, "fp32": None, "fp16": torch.float16, "bf16": torch.bfloat16}
     if mode not in choices:
         raise DataError(f"mixed_precision must be auto, no, fp16 or bf16, got {mode!r}")

@@ -18,7 +18,6 @@ from pathlib import Path
 from typing import Any, Iterator, Sequence
 
 import torch
-from PIL import Image
 
 from ..data.images import load_image
 from ..encoders.geotext.preprocess import ImageTransform, RandomAugment, pre_caption
@@ -36,16 +35,11 @@ class TrainRecord:
     boxes: list[list[float] | None]
 
 
-def default_image_root(train_file: Path) -> Path:
-    """``images/`` beside the json when it exists (the dataset's layout), else the json's folder."""
-    candidate = train_file.parent / "images"
-    return candidate if candidate.is_dir() else train_file.parent
-
-
 def read_train_json(path: str | Path, image_root: str | Path | None = None, check_files: bool = True) -> list[TrainRecord]:
     """Read and validate a GeoText-format training file; errors name the file, record and field."""
     file = Path(path)
-    root = Path(image_root) if image_root else default_image_root(file)
+    images = file.parent / "images"   # the default root: images/ beside the json (the dataset's layout), else its folder
+    root = Path(image_root) if image_root else images if images.is_dir() else file.parent
     try:
         data = json.loads(file.read_text(encoding="utf-8"))
     except FileNotFoundError as exc:
@@ -95,9 +89,7 @@ class GeoTextTrainDataset(torch.utils.data.Dataset):
         self.max_words = max_words
         self.seed = seed
         self.epoch = 0
-        self.image_index: dict[str, int] = {}
-        for rec in self.records:
-            self.image_index.setdefault(rec.image_id, len(self.image_index))
+        self.image_index = {image_id: n for n, image_id in enumerate(dict.fromkeys(r.image_id for r in self.records))}
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = epoch
@@ -155,8 +147,8 @@ class EpochSampler(torch.utils.data.Sampler[int]):
     """A seeded permutation per epoch, split across ranks like ``DistributedSampler`` (padded to a
     multiple of the world size), that can start ``skip`` samples into this rank's share."""
 
-    def __init__(self, size: int, seed: int = 42, rank: int = 0, world: int = 1, shuffle: bool = True) -> None:
-        self.size, self.seed, self.rank, self.world, self.shuffle = size, seed, rank, world, shuffle
+    def __init__(self, size: int, seed: int = 42, rank: int = 0, world: int = 1) -> None:
+        self.size, self.seed, self.rank, self.world = size, seed, rank, world
         self.epoch = 0
         self.skip = 0
         self.per_rank = -(-size // world)
@@ -165,20 +157,9 @@ class EpochSampler(torch.utils.data.Sampler[int]):
         self.epoch, self.skip = epoch, skip
 
     def __iter__(self) -> Iterator[int]:
-        if self.shuffle:
-            order = torch.randperm(self.size, generator=torch.Generator().manual_seed(self.seed + self.epoch)).tolist()
-        else:
-            order = list(range(self.size))
+        order = torch.randperm(self.size, generator=torch.Generator().manual_seed(self.seed + self.epoch)).tolist()
         order += order[:self.per_rank * self.world - self.size]
         return iter(order[self.rank::self.world][self.skip:])
 
     def __len__(self) -> int:
         return max(self.per_rank - self.skip, 0)
-
-
-def make_train_image(path: Path, size: int = 48, seed: int = 0) -> None:
-    """A small random-noise JPEG (for tests and smoke runs)."""
-    gen = torch.Generator().manual_seed(seed)
-    pixels = torch.randint(0, 256, (size, size, 3), generator=gen, dtype=torch.uint8).numpy()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    Image.fromarray(pixels).save(path, quality=90)

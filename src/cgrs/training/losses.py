@@ -52,23 +52,13 @@ def gather(tensor: torch.Tensor) -> torch.Tensor:
     return tensor
 
 
-def gather_plain(tensor: torch.Tensor) -> torch.Tensor:
-    if dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1:
-        parts = [torch.empty_like(tensor) for _ in range(dist.get_world_size())]
-        dist.all_gather(parts, tensor.contiguous())
-        return torch.cat(parts)
-    return tensor
-
-
 def itc_loss(image_feat: torch.Tensor, text_feat: torch.Tensor, temp: torch.Tensor | float,
              idx: torch.Tensor | None = None) -> torch.Tensor:
     """Contrastive loss of normalised features; ``idx`` (image ids) groups the positives."""
     image_all, text_all = gather(image_feat), gather(text_feat)
     logits = image_all @ text_all.t() / temp
-    if idx is None:
-        labels = torch.arange(len(logits), device=logits.device)
-        return (F.cross_entropy(logits, labels) + F.cross_entropy(logits.t(), labels)) / 2
-    ids = gather_plain(idx.view(-1, 1))
+    # without ids every pair is its own positive (one-hot targets: the plain cross-entropy)
+    ids = torch.arange(len(logits), device=logits.device).view(-1, 1) if idx is None else gather(idx.view(-1, 1))
     positives = (ids == ids.t()).float()
     targets = positives / positives.sum(dim=1, keepdim=True)
     loss_i2t = -(F.log_softmax(logits, dim=1) * targets).sum(dim=1).mean()
@@ -85,11 +75,8 @@ def sample_hard_negatives(image_feat: torch.Tensor, text_feat: torch.Tensor, tem
     sim_i2t = image_feat @ text_feat.t() / temp
     weights_i2t = F.softmax(sim_i2t.float(), dim=1) + 1e-5
     weights_t2i = F.softmax(sim_i2t.t().float(), dim=1) + 1e-5
-    if idx is None:
-        same = torch.eye(len(image_feat), dtype=torch.bool, device=image_feat.device)
-    else:
-        ids = idx.view(-1, 1)
-        same = ids == ids.t()
+    ids = torch.arange(len(image_feat), device=image_feat.device).view(-1, 1) if idx is None else idx.view(-1, 1)
+    same = ids == ids.t()
     weights_i2t = weights_i2t.masked_fill(same, 0)
     weights_t2i = weights_t2i.masked_fill(same, 0)
 
@@ -162,11 +149,6 @@ def relation_targets(box_a: torch.Tensor, box_b: torch.Tensor) -> tuple[torch.Te
     return classify(dx, 0.5 * box_a[:, 2]), classify(dy, 0.5 * box_a[:, 3])
 
 
-def relation_class(horizontal: torch.Tensor, vertical: torch.Tensor) -> torch.Tensor:
-    """The 9-way class 3 * horizontal + vertical."""
-    return 3 * horizontal + vertical
-
-
 def spatial_loss_from_scores(scores: torch.Tensor, horizontal: torch.Tensor, vertical: torch.Tensor) -> torch.Tensor:
     """Mean over pairs of CE(scores[:, :3], horizontal) + CE(scores[:, 3:], vertical)."""
     scores = scores.float()
@@ -202,9 +184,4 @@ class LossWeights:
 
 def total_loss(parts: dict[str, torch.Tensor], weights: LossWeights) -> torch.Tensor:
     """Weighted sum of the parts present (grounding/spatial may be absent for a batch)."""
-    total = weights.itc * parts["itc"] + weights.itm * parts["itm"]
-    if "grounding" in parts:
-        total = total + weights.grounding * parts["grounding"]
-    if "spatial" in parts:
-        total = total + weights.spatial * parts["spatial"]
-    return total
+    return sum(getattr(weights, name) * parts[name] for name in ("itc", "itm", "grounding", "spatial") if name in parts)
