@@ -20,6 +20,7 @@ caption store's primary key, first write wins; the embedding store skips stored 
 from __future__ import annotations
 
 import asyncio
+import importlib
 import logging
 import math
 import os
@@ -31,6 +32,7 @@ from typing import TYPE_CHECKING, Any, Iterator, Sequence
 import numpy as np
 from pydantic import Field, field_validator
 
+from .. import errors
 from ..errors import CgrsError, ModelLoadError
 from ..registry import Options, validate_options
 from .base import EXECUTORS, Executor, Progress
@@ -87,57 +89,53 @@ def _unwrap(exc: BaseException) -> BaseException | None:
         stack.extend([current.__cause__, current.__context__, getattr(current, "cause", None),
                       *[a for a in getattr(current, "args", ()) if isinstance(a, BaseException)]])
     match = re.search(r"cgrs\.errors\.(\w+): ([^\n]+)", str(exc))  # a remote traceback kept only as text
-    if match:
-        from .. import errors
+    cls = _error_class(match.group(1)) if match else None
+    return cls(match.group(2).strip()) if cls else None
 
-        cls = getattr(errors, match.group(1), None)
-        if isinstance(cls, type) and issubclass(cls, CgrsError):
-            return cls(match.group(2).strip())
-    return None
+
+def _error_class(name: str) -> type[CgrsError] | None:
+    cls = getattr(errors, name, None)
+    return cls if isinstance(cls, type) and issubclass(cls, CgrsError) else None
 
 
 # -- worker side ----------------------------------------------------------------------------------------
-def _worker_setup(imports: Sequence[str], threads: int | None) -> None:
-    import importlib
+def _build(role: str, config: PipelineConfig, imports: Sequence[str], threads: int | None) -> tuple[Any, str]:
+    """(model, "") for an actor, built once as the driver builds it (``cgrs.factory.build_<role>`` of its config),
+    or (None, the error text) to send back with every batch: Ray alone would only say "actor died"."""
+    try:
+        for module in imports:   # modules that register backends
+            importlib.import_module(module)
+        if threads:
+            import torch
 
-    for module in imports:
-        importlib.import_module(module)
-    if threads:
-        import torch
+            torch.set_num_threads(threads)
+        from .. import factory
 
-        torch.set_num_threads(threads)
+        return getattr(factory, f"build_{role}")(config), ""
+    except Exception as exc:
+        return None, _error_text(exc)
 
 
 class EmbedWorker:
     """One actor: builds the encoder once, then embeds batches of image paths."""
 
     def __init__(self, config: PipelineConfig, imports: Sequence[str] = (), threads: int | None = None) -> None:
-        self.encoder, self.fatal, self.config = None, "", config
-        try:
-            _worker_setup(imports, threads)
-            from ..factory import build_encoder
-
-            self.encoder = build_encoder(config)
-        except Exception as exc:  # reported through the results: Ray would only say "actor died"
-            self.fatal = _error_text(exc)
+        self.config = config
+        self.encoder, self.fatal = _build("encoder", config, imports, threads)
 
     def __call__(self, batch: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         from ..data.dataset import GalleryImage
         from ..data.loader import load_images
 
         images = [GalleryImage(str(i), Path(str(p))) for i, p in zip(batch["image_id"], batch["path"])]
-        if self.encoder is None:
-            return {"key": np.asarray(batch["key"]), "vector": np.zeros((len(images), 1), np.float32),
-                    "encoder_id": np.asarray([""] * len(images)), "error": np.asarray([self.fatal] * len(images), dtype=object)}
-        error = ""
-        try:
-            vectors = np.asarray(self.encoder.encode_images(load_images(images, self.config.workers)),
-                                 dtype=np.float32)
-        except CgrsError as exc:  # a bad image: sent back as data, raised on the driver as the same error
-            error = _error_text(exc)
-            vectors = np.zeros((len(images), getattr(self.encoder, "dim", 1)), dtype=np.float32)
+        error, vectors = self.fatal, np.zeros((len(images), getattr(self.encoder, "dim", 1)), dtype=np.float32)
+        if self.encoder is not None:
+            try:
+                vectors = np.asarray(self.encoder.encode_images(load_images(images, self.config.workers)), dtype=np.float32)
+            except CgrsError as exc:  # a bad image: sent back as data, raised on the driver as the same error
+                error = _error_text(exc)
         return {"key": np.asarray(batch["key"]), "vector": vectors,
-                "encoder_id": np.asarray([self.encoder.id] * len(images)),
+                "encoder_id": np.asarray([getattr(self.encoder, "id", "")] * len(images)),
                 "error": np.asarray([error] * len(images), dtype=object)}
 
 
@@ -147,31 +145,25 @@ def _error_text(exc: BaseException) -> str:
     return f"{name}\t{detail}"
 
 
-def _raise_worker_error(text: str) -> None:
-    """Re-raise on the driver an error a worker sent back as ``"<class name>\t<message>"``."""
-    from .. import errors
-
-    name, _, message = text.partition("\t")
-    cls = getattr(errors, name, None)
-    if not (isinstance(cls, type) and issubclass(cls, CgrsError)):
-        cls = CgrsError
-    raise cls(message)
+def _check_batch(out: dict[str, np.ndarray], errors_in: str, built: str, expected: str, hint: str = "") -> None:
+    """On the driver: re-raise the first error a worker sent back (``"<class name>\t<message>"`` in column
+    ``errors_in``), or refuse a model (column ``built``) other than the driver's."""
+    failed = [e for e in out[errors_in].tolist() if e]
+    if failed:
+        name, _, message = str(failed[0]).partition("\t")
+        raise (_error_class(name) or CgrsError)(message)
+    ids = set(out[built].tolist())
+    if ids != {expected}:
+        raise ModelLoadError(f"Ray workers built {built.removesuffix('_id')} {sorted(ids)} but the driver has {expected!r}{hint}")
 
 
 class CaptionWorker:
     """One actor: builds the captioner once, then captions batches (one outcome per image, failures too)."""
 
     def __init__(self, config: PipelineConfig, imports: Sequence[str] = (), threads: int | None = None) -> None:
-        self.captioner, self.fatal = None, ""
-        try:
-            _worker_setup(imports, threads)
-            from ..factory import build_captioner
-
-            # ``retrieval`` over a ``lite`` stage 1: the factory builds that encoder from the driver's
-            # config, so the worker's captioner embeds with the driver's settings (precision, device)
-            self.captioner = build_captioner(config)
-        except Exception as exc:  # reported through the results: Ray would only say "actor died"
-            self.fatal = _error_text(exc)
+        # ``retrieval`` over a ``lite`` stage 1: the factory builds that encoder from the driver's
+        # config, so the worker's captioner embeds with the driver's settings (precision, device)
+        self.captioner, self.fatal = _build("captioner", config, imports, threads)
 
     def __call__(self, batch: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         from ..captioners.base import CaptionJob, CaptionOutcome
@@ -179,13 +171,9 @@ class CaptionWorker:
 
         jobs = [CaptionJob(str(k), str(i), Path(str(p))) for k, i, p in zip(batch["key"], batch["image_id"], batch["path"])]
         captioner = self.captioner
-        if captioner is None:
-            n = len(jobs)
-            return {"key": np.asarray([j.key for j in jobs], dtype=object), "text": np.asarray([""] * n, dtype=object),
-                    "ok": np.zeros(n, bool), "error": np.asarray([""] * n, dtype=object),
-                    "prompt_tokens": np.full(n, -1), "completion_tokens": np.full(n, -1),
-                    "captioner": np.asarray([""] * n, dtype=object), "fatal": np.asarray([self.fatal] * n, dtype=object)}
-        if captioner.is_async:
+        if captioner is None:   # no outcome (neither text nor error): the driver raises ``fatal``
+            outcomes = [CaptionOutcome(j.key) for j in jobs]
+        elif captioner.is_async:
             found: list[CaptionOutcome] = []
             asyncio.run(_run_async(captioner, jobs, found.append))
             by_key = {o.key: o for o in found}
@@ -203,8 +191,8 @@ class CaptionWorker:
             "error": np.asarray([o.error or "" for o in outcomes], dtype=object),
             "prompt_tokens": np.asarray([-1 if o.prompt_tokens is None else o.prompt_tokens for o in outcomes], dtype=np.int64),
             "completion_tokens": np.asarray([-1 if o.completion_tokens is None else o.completion_tokens for o in outcomes], dtype=np.int64),
-            "captioner": np.asarray([f"{captioner.id}\t{captioner.prompt_hash}"] * n, dtype=object),
-            "fatal": np.asarray([""] * n, dtype=object),
+            "captioner": np.asarray([f"{captioner.id}\t{captioner.prompt_hash}" if captioner is not None else ""] * n, dtype=object),
+            "fatal": np.asarray([self.fatal] * n, dtype=object),
         }
 
 
@@ -247,11 +235,7 @@ class RayExecutor(Executor):
             except (ConnectionError, RuntimeError, ValueError) as exc:
                 raise ModelLoadError(f"cannot connect to the Ray cluster at {address or 'a new local cluster'}: {exc}") from exc
         context = ray.data.DataContext.get_current()
-        context.enable_progress_bars = False   # the CLI draws its own bar from the commits
-        try:
-            context.enable_operator_progress_bars = False
-        except AttributeError:  # pragma: no cover - older Ray Data
-            pass
+        context.enable_progress_bars = context.enable_operator_progress_bars = False   # the CLI draws its own bar
         return ray
 
     def _plan(self, ray, n_items: int, batch_size: int) -> _Plan:
@@ -287,14 +271,11 @@ class RayExecutor(Executor):
         log.info("ray executor: %d rows, %d blocks, %d actors x (%s CPU, %s GPU), batch %d", len(rows), plan.blocks,
                  plan.actors, plan.num_cpus, plan.num_gpus, plan.batch_size)
         dataset = ray.data.from_items(rows, override_num_blocks=plan.blocks)
-        kwargs: dict[str, Any] = {"num_cpus": plan.num_cpus}
-        if plan.num_gpus:
-            kwargs["num_gpus"] = plan.num_gpus
         mapped = dataset.map_batches(
             worker_cls, batch_size=plan.batch_size, batch_format="numpy",
             compute=ray.data.ActorPoolStrategy(size=plan.actors),
             fn_constructor_kwargs={"config": config, "imports": list(self.options.worker_imports), "threads": plan.threads},
-            **kwargs)
+            num_cpus=plan.num_cpus, **({"num_gpus": plan.num_gpus} if plan.num_gpus else {}))
         try:
             yield from mapped.iter_batches(batch_size=None, batch_format="numpy", prefetch_batches=0)
         except Exception as exc:
@@ -321,13 +302,7 @@ class RayExecutor(Executor):
         seen: set[str] = set()   # a retried or duplicated batch is dropped here (and by the store)
         with store.writer(self.options.shard_rows, self.options.flush_s) as writer:
             for out in self._run(EmbedWorker, self._config(config), rows, batch_size):
-                failed = [e for e in out["error"].tolist() if e]
-                if failed:
-                    _raise_worker_error(str(failed[0]))
-                ids = set(out["encoder_id"].tolist())
-                if ids != {expected}:
-                    raise ModelLoadError(f"Ray workers built encoder {sorted(ids)} but the driver has {expected!r}: "
-                                         f"is the model folder the same on every node?")
+                _check_batch(out, "error", "encoder_id", expected, ": is the model folder the same on every node?")
                 fresh = [i for i, k in enumerate(out["key"].tolist()) if not (k in seen or seen.add(k))]
                 if not fresh:
                     continue
@@ -355,12 +330,7 @@ class RayExecutor(Executor):
         expected = f"{captioner.id}\t{captioner.prompt_hash}"
         seen: set[str] = set()   # a retried or duplicated batch is dropped here (and by the store's key)
         for out in self._run(CaptionWorker, config, rows, batch_size):
-            fatal = [e for e in out["fatal"].tolist() if e]
-            if fatal:
-                _raise_worker_error(str(fatal[0]))
-            ids = set(out["captioner"].tolist())
-            if ids != {expected}:
-                raise ModelLoadError(f"Ray workers built captioner {sorted(ids)} but the driver has {expected!r}")
+            _check_batch(out, "fatal", "captioner", expected)
             for key, text, ok, error, pt, ct in zip(out["key"], out["text"], out["ok"], out["error"],
                                                     out["prompt_tokens"], out["completion_tokens"]):
                 key = str(key)
