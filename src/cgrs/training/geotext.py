@@ -31,7 +31,7 @@ from torch import nn
 
 from ..encoders.geotext.checkpoint import load_checkpoint, load_into, save_checkpoint
 from ..encoders.geotext.config import GeoTextConfig
-from ..encoders.geotext.encoder import resolve_config
+from ..encoders.geotext.encoder import load_tokenizer, resolve_config
 from ..encoders.geotext.model import GeoTextModel
 from ..errors import DataError, ModelLoadError
 from .geotext_data import Collate, EpochSampler, GeoTextTrainDataset, read_train_json
@@ -188,8 +188,6 @@ class _Run:
 
     def _build_model(self) -> None:
         """The model (from the init checkpoint, else random) on the device, and the BERT tokenizer."""
-        from transformers import AutoTokenizer
-
         cfg = self.cfg
         init = load_checkpoint(cfg.init_checkpoint, cfg.trust_checkpoint) if cfg.init_checkpoint else None
         self.model_config: GeoTextConfig = resolve_config(cfg.model_config, init.geotext_config if init else None)
@@ -197,10 +195,7 @@ class _Run:
         if init is not None:
             load_into(self.model, init.state_dict, f"init checkpoint {cfg.init_checkpoint}")
         self.model.to(self.device)
-        try:
-            self.tokenizer = AutoTokenizer.from_pretrained(str(cfg.tokenizer))
-        except Exception as exc:
-            raise ModelLoadError(f"cannot load the BERT tokenizer {cfg.tokenizer!r}: {exc}") from exc
+        self.tokenizer = load_tokenizer(cfg.tokenizer)
 
     def _build_data(self) -> None:
         """The augmented dataset, this rank's sampler and the schedule's length in optimiser steps."""

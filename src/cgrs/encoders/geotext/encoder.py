@@ -32,9 +32,18 @@ DEFAULT_TOKENIZER = "bert-base-uncased"
 def resolve_device(device: str | None) -> str:
     import torch
 
-    if device in (None, "", "auto"):
-        return "cuda" if torch.cuda.is_available() else "cpu"
-    return device
+    return ("cuda" if torch.cuda.is_available() else "cpu") if device in (None, "", "auto") else device
+
+
+def load_tokenizer(name: str | None):
+    """The BERT tokenizer (a local folder or hub id; default bert-base-uncased); a ModelLoadError naming it."""
+    from transformers import AutoTokenizer
+
+    name = str(name or DEFAULT_TOKENIZER)
+    try:
+        return AutoTokenizer.from_pretrained(name)
+    except Exception as exc:
+        raise ModelLoadError(f"cannot load the BERT tokenizer {name!r} (a local folder or hub id): {exc}") from exc
 
 
 def resolve_config(config: str | GeoTextConfig | dict | None, from_file: GeoTextConfig | None) -> GeoTextConfig:
@@ -64,7 +73,6 @@ class GeoTextRuntime:
                  fp16: bool | None = None, config: str | GeoTextConfig | dict | None = None,
                  trust_checkpoint: bool = False) -> None:
         import torch
-        from transformers import AutoTokenizer
 
         from .checkpoint import load_checkpoint, load_into
         from .model import GeoTextModel
@@ -82,13 +90,9 @@ class GeoTextRuntime:
         load_into(model, loaded.state_dict, f"checkpoint {self.path}")
         self.dtype = torch.float16 if self.fp16 else torch.float32
         self.model = model.to(self.device, self.dtype).eval()   # the official eval halves the model too
-        tokenizer = tokenizer or DEFAULT_TOKENIZER
-        try:
-            self.tokenizer = AutoTokenizer.from_pretrained(str(tokenizer))
-        except Exception as exc:
-            raise ModelLoadError(f"cannot load the BERT tokenizer {tokenizer!r} (a local folder or hub id): {exc}") from exc
+        self.tokenizer = load_tokenizer(tokenizer)
         if len(self.tokenizer) > self.config.text.vocab_size:
-            raise ModelLoadError(f"tokenizer {tokenizer!r} has {len(self.tokenizer)} tokens, more than the model's "
+            raise ModelLoadError(f"tokenizer {tokenizer or DEFAULT_TOKENIZER!r} has {len(self.tokenizer)} tokens, more than the model's "
                                  f"{self.config.text.vocab_size}-word vocabulary")
         self.transform = ImageTransform(self.config.image_res, self.config.image_mean, self.config.image_std)
         arch = hashlib.sha256(json.dumps(self.config.to_dict(), sort_keys=True).encode()).hexdigest()[:8]

@@ -46,8 +46,7 @@ class ImageTransform:
         return image
 
     def to_tensor(self, image: Image.Image) -> torch.Tensor:
-        array = np.asarray(image, dtype=np.uint8)
-        tensor = torch.from_numpy(array.copy()).permute(2, 0, 1).float().div_(255.0)
+        tensor = torch.from_numpy(np.array(image, dtype=np.uint8)).permute(2, 0, 1).float().div_(255.0)
         return (tensor - self.mean) / self.std
 
     def __call__(self, image: Image.Image) -> torch.Tensor:
@@ -73,15 +72,9 @@ class RandomAugment:
 
     def __call__(self, image: Image.Image, rng: random.Random) -> Image.Image:
         for _ in range(self.n):
-            op = rng.choice(self.OPS)
-            if rng.random() > 0.5:
-                continue
-            if op == "AutoContrast":
-                image = ImageOps.autocontrast(image)
-            elif op == "Equalize":
-                image = ImageOps.equalize(image)
-            elif op == "Brightness":
-                image = ImageEnhance.Brightness(image).enhance(self.factor)
-            elif op == "Sharpness":
-                image = ImageEnhance.Sharpness(image).enhance(self.factor)
+            op, apply = rng.choice(self.OPS), rng.random() <= 0.5
+            if apply and op in ("AutoContrast", "Equalize"):
+                image = getattr(ImageOps, op.lower())(image)            # autocontrast, equalize
+            elif apply and op in ("Brightness", "Sharpness"):
+                image = getattr(ImageEnhance, op)(image).enhance(self.factor)
         return image

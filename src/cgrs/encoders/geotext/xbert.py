@@ -12,6 +12,8 @@ plus the persistent ``embeddings.position_ids`` buffer, with no pooler: the layo
 
 from __future__ import annotations
 
+from collections import OrderedDict
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -90,15 +92,6 @@ class BertAttention(nn.Module):
         return self.output(self.self(x, mask, context), x)
 
 
-class BertIntermediate(nn.Module):
-    def __init__(self, config: TextConfig) -> None:
-        super().__init__()
-        self.dense = nn.Linear(config.hidden_size, config.intermediate_size)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return F.gelu(self.dense(x))
-
-
 class BertLayer(nn.Module):
     def __init__(self, config: TextConfig, index: int, encoder_width: int) -> None:
         super().__init__()
@@ -106,7 +99,8 @@ class BertLayer(nn.Module):
         self.has_cross_attention = index >= config.fusion_layer
         if self.has_cross_attention:
             self.crossattention = BertAttention(config, encoder_width)
-        self.intermediate = BertIntermediate(config)
+        self.intermediate = nn.Sequential(OrderedDict(dense=nn.Linear(config.hidden_size, config.intermediate_size),
+                                                      act=nn.GELU()))
         self.output = BertOutput(config, config.intermediate_size)
 
     def forward(self, x: torch.Tensor, mask: torch.Tensor | None, image: torch.Tensor | None,
