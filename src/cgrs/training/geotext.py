@@ -31,7 +31,7 @@ from torch import nn
 
 from ..encoders.geotext.checkpoint import load_checkpoint, load_into, save_checkpoint
 from ..encoders.geotext.config import GeoTextConfig
-from ..encoders.geotext.encoder import resolve_config
+from ..encoders.geotext.encoder import load_tokenizer, resolve_config
 from ..encoders.geotext.model import GeoTextModel
 from ..errors import DataError, ModelLoadError
 from .geotext_data import Collate, EpochSampler, GeoTextTrainDataset, read_train_json
@@ -39,8 +39,7 @@ from .losses import LossWeights, box_losses, itc_loss, matching_loss, spatial_lo
 
 Progress = Callable[[str, int, int], None]
 LAST = "checkpoint_last.pth"
-NO_DECAY = ("bias", "LayerNorm.bias", "LayerNorm.weight", "norm.bias", "norm.weight", "norm1.bias", "norm1.weight",
-            "norm2.bias", "norm2.weight")
+NO_DECAY = ("bias", "LayerNorm.weight", "norm.weight", "norm1.weight", "norm2.weight")   # substrings of the names
 
 
 @dataclass
@@ -126,12 +125,7 @@ def _dist_setup(requested: str | None) -> tuple[int, int, torch.device, bool]:
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
     local = int(os.environ.get("LOCAL_RANK", "0"))
-    if requested:
-        device = torch.device(requested)
-    elif torch.cuda.is_available():
-        device = torch.device(f"cuda:{local}")
-    else:
-        device = torch.device("cpu")
+    device = torch.device(requested or (f"cuda:{local}" if torch.cuda.is_available() else "cpu"))
     if device.type == "cuda":
         torch.cuda.set_device(device)
     created = world > 1 and not dist.is_initialized()
@@ -142,9 +136,7 @@ def _dist_setup(requested: str | None) -> tuple[int, int, torch.device, bool]:
 
 def _precision(mode: str, device: torch.device) -> torch.dtype | None:
     if mode == "auto":
-        if device.type != "cuda":
-            return None
-        return torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
+        return (torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16) if device.type == "cuda" else None
     choices = {"no": None, "fp32": None, "fp16": torch.float16, "bf16": torch.bfloat16}
     if mode not in choices:
         raise DataError(f"mixed_precision must be auto, no, fp16 or bf16, got {mode!r}")
@@ -196,8 +188,6 @@ class _Run:
 
     def _build_model(self) -> None:
         """The model (from the init checkpoint, else random) on the device, and the BERT tokenizer."""
-        from transformers import AutoTokenizer
-
         cfg = self.cfg
         init = load_checkpoint(cfg.init_checkpoint, cfg.trust_checkpoint) if cfg.init_checkpoint else None
         self.model_config: GeoTextConfig = resolve_config(cfg.model_config, init.geotext_config if init else None)
@@ -205,10 +195,7 @@ class _Run:
         if init is not None:
             load_into(self.model, init.state_dict, f"init checkpoint {cfg.init_checkpoint}")
         self.model.to(self.device)
-        try:
-            self.tokenizer = AutoTokenizer.from_pretrained(str(cfg.tokenizer))
-        except Exception as exc:
-            raise ModelLoadError(f"cannot load the BERT tokenizer {cfg.tokenizer!r}: {exc}") from exc
+        self.tokenizer = load_tokenizer(cfg.tokenizer)
 
     def _build_data(self) -> None:
         """The augmented dataset, this rank's sampler and the schedule's length in optimiser steps."""
