@@ -13,7 +13,7 @@ import pytest
 from cgrs.captioners import CAPTIONERS
 from cgrs.encoders import ENCODERS, RESCORERS
 from cgrs.errors import DataError, UnknownBackendError
-from cgrs.executors import EXECUTORS
+from cgrs.executors import EXECUTORS, validate_executor
 from cgrs.factory import build_index, validate_config
 from cgrs.index import INDEXES
 from cgrs.pipeline import Pipeline, PipelineConfig
@@ -119,7 +119,7 @@ def test_validate_config_checks_every_role_before_anything_is_built(field, value
     extra = {"rescorer": "geotext-itm:missing.pth"} if field == "rescorer_options" else {}
     cfg = PipelineConfig(**{field: values}, **extra)
     with pytest.raises(DataError) as err:
-        validate_config(cfg, "Python")
+        (validate_executor if field == "executor_options" else validate_config)(cfg, "Python")
     for fragment in [*fragments, "(from Python)"]:
         assert fragment in str(err.value)
     with pytest.raises(DataError):

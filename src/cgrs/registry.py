@@ -282,7 +282,8 @@ class Registry(Generic[T]):
         """
         backend, arg, checked = self._check(spec, options, source, context)
         if isinstance(checked, BaseModel):
-            if "options" in inspect.signature(backend.factory).parameters:  # a factory taking the model itself
+            param = inspect.signature(backend.factory).parameters.get("options")
+            if param is not None and param.kind is not param.VAR_KEYWORD:  # a factory taking the model itself
                 return backend.factory(arg, options=checked, **(objects or {}))
             checked = checked.model_dump(exclude_unset=True)   # a class's keyword constructor
         checked.update(objects or {})
