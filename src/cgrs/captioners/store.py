@@ -72,11 +72,6 @@ CREATE TABLE IF NOT EXISTS runs (
 # -> submitted (batch id known) -> done (results committed); local: written for `vllm run-batch`;
 # abandoned: a planned file that vanished before upload (its keys are planned again).
 OPEN_BATCH_STATES = ("planned", "uploaded", "submitted")
-BATCH_FILE_COLUMNS = ("file_key", "sha256", "captioner_id", "prompt_hash", "state", "path", "n_requests", "n_bytes",
-                      "file_id", "batch_id", "batch_status", "output_file_id", "error_file_id", "reason",
-                      "created_at", "updated_at")
-RUN_COLUMNS = ("run_id", "kind", "captioner_id", "prompt_hash", "started_at", "finished_at", "requested",
-               "captioned", "failed", "prompt_tokens", "completion_tokens", "batch_id", "note")
 
 
 class CaptionStoreError(CgrsError):
@@ -110,9 +105,12 @@ def _store_error(path: Path, exc: sqlite3.Error) -> CaptionStoreError | None:
     if isinstance(exc, sqlite3.OperationalError) and not any(
             word in text for word in ("malformed", "not a database", "corrupt", "disk image")):
         return CaptionStoreError(f"caption store {path}: {text}")
-    return CaptionStoreError(
-        f"caption store {path} is damaged ({text}); it is only a cache: move it aside (mv {path} {path}.bad) "
-        f"to start afresh, or run `cgrs captions repair --store {path}` to keep what is readable")
+    return CaptionStoreError(_damaged(path, text))
+
+
+def _damaged(path: Path, problem: str) -> str:
+    return (f"caption store {path} is damaged ({problem}); it is only a cache: move it aside (mv {path} {path}.bad) "
+            f"to start afresh, or run `cgrs captions repair --store {path}` to keep what is readable")
 
 
 @dataclass(frozen=True)
@@ -159,31 +157,32 @@ class CaptionStore:
         self.read_only = _needs_read_only(self.path) if read_only is None else read_only
         if not self.read_only:
             self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._lock = threading.Lock()
-        self._db = None
-        try:
-            if self.read_only and self.path.exists():
-                # immutable: nothing can change a file whose folder is read-only, and SQLite then
-                # needs no -wal/-shm beside it
-                frozen = "" if os.access(self.path.parent, os.W_OK) else "&immutable=1"
-                uri = f"file:{urllib.parse.quote(str(self.path.resolve()))}?mode=ro{frozen}"
-                self._db = sqlite3.connect(uri, uri=True, check_same_thread=False, isolation_level=None, timeout=30)
-                self._db.execute("SELECT COUNT(*) FROM sqlite_master").fetchone()
-            elif self.read_only:  # nothing stored yet: an empty store that reads as such
-                self._db = sqlite3.connect(":memory:", check_same_thread=False, isolation_level=None)
-                self._db.executescript(SCHEMA)
-            else:
-                self._db = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None, timeout=30)
-                self._db.execute("PRAGMA journal_mode=WAL")
-                self._db.execute("PRAGMA synchronous=NORMAL")
-                self._db.executescript(f"BEGIN; {SCHEMA} COMMIT;")  # every table or none (a full disk)
-        except sqlite3.Error as exc:
-            if self._db is not None:
-                self._db.close()
-            error = _store_error(self.path, exc)
-            if error is None:
+        self._lock, self._db = threading.Lock(), None
+        with self._locked():
+            try:
+                self._connect()
+            except sqlite3.Error:
+                if self._db is not None:
+                    self._db.close()
                 raise
-            raise error from None
+
+    def _connect(self) -> None:
+        if self.read_only and self.path.exists():
+            # immutable: nothing can change a file whose folder is read-only, and SQLite then
+            # needs no -wal/-shm beside it
+            frozen = "" if os.access(self.path.parent, os.W_OK) else "&immutable=1"
+            uri = f"file:{urllib.parse.quote(str(self.path.resolve()))}?mode=ro{frozen}"
+            self._db = sqlite3.connect(uri, uri=True, check_same_thread=False, isolation_level=None, timeout=30)
+            self._db.execute("SELECT COUNT(*) FROM sqlite_master").fetchone()
+        elif self.read_only:  # nothing stored yet: an empty store that reads as such
+            self._db = sqlite3.connect(":memory:", check_same_thread=False, isolation_level=None)
+            self._db.executescript(SCHEMA)
+        else:
+            self._db = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None, timeout=30)
+            self._db.execute("PRAGMA journal_mode=WAL")
+            self._db.execute("PRAGMA synchronous=NORMAL")
+            self._db.executescript(f"BEGIN; {SCHEMA} COMMIT;")  # every table or none (a full disk)
+        self._db.row_factory = sqlite3.Row  # rows read as tuples and as {column: value}
 
     @contextlib.contextmanager
     def _locked(self) -> Iterator[None]:
@@ -191,11 +190,8 @@ class CaptionStore:
         with self._lock:
             try:
                 yield
-            except sqlite3.Error as exc:
-                error = _store_error(self.path, exc)
-                if error is None:
-                    raise
-                raise error from None
+            except sqlite3.Error as exc:  # programming errors (None) go on as they are
+                raise (_store_error(self.path, exc) or exc) from None
 
     def _writable(self) -> None:
         if self.read_only:
@@ -236,47 +232,38 @@ class CaptionStore:
         return self.put_many(captioner_id, prompt_hash, [(outcome, image_id)])[0] == 1
 
     def get(self, image_key: str, captioner_id: str, prompt_hash: str) -> str | None:
-        with self._locked():
-            row = self._db.execute(
-                "SELECT caption FROM captions WHERE image_key=? AND captioner_id=? AND prompt_hash=?",
-                (image_key, captioner_id, prompt_hash),
-            ).fetchone()
-        return row[0] if row else None
+        return self.get_many([image_key], captioner_id, prompt_hash).get(image_key)
 
     def get_many(self, keys: Iterable[str], captioner_id: str, prompt_hash: str) -> dict[str, str]:
-        """Captions for the keys that have one (chunked to stay under SQLite's variable limit)."""
-        keys = list(dict.fromkeys(keys))
-        found: dict[str, str] = {}
-        with self._locked():
-            for start in range(0, len(keys), 500):
-                chunk = keys[start:start + 500]
-                marks = ",".join("?" * len(chunk))
-                rows = self._db.execute(
-                    f"SELECT image_key, caption FROM captions WHERE captioner_id=? AND prompt_hash=? "
-                    f"AND image_key IN ({marks})", (captioner_id, prompt_hash, *chunk),
-                )
-                found.update(rows.fetchall())
-        return found
+        """Captions for the keys that have one."""
+        return dict(self._rows("SELECT image_key, caption FROM captions", captioner_id=captioner_id,
+                               prompt_hash=prompt_hash, image_key=list(dict.fromkeys(keys))))
 
     def missing(self, keys: Iterable[str], captioner_id: str, prompt_hash: str) -> list[str]:
         keys = list(dict.fromkeys(keys))
         have = self.get_many(keys, captioner_id, prompt_hash)
         return [k for k in keys if k not in have]
 
-    def _rows(self, select: str, order: str = "", **where: str | None) -> list[tuple]:
-        """The rows of ``select`` whose columns equal each given (not None) value of ``where``."""
+    def _rows(self, select: str, order: str = "", **where: Any) -> list[sqlite3.Row]:
+        """The rows of ``select`` whose columns equal each given (not None) value of ``where``, or for a
+        list, one of its values (asked 500 at a time, under SQLite's variable limit)."""
         given = {column: value for column, value in where.items() if value is not None}
-        query = select + "".join(f" {'AND' if n else 'WHERE'} {column}=?" for n, column in enumerate(given))
+        for column, value in given.items():
+            if isinstance(value, list) and len(value) > 500:
+                return [row for start in range(0, len(value), 500)
+                        for row in self._rows(select, order, **given | {column: value[start:start + 500]})]
+        tests = [f"{c} IN ({','.join('?' * len(v))})" if isinstance(v, list) else f"{c}=?" for c, v in given.items()]
+        args = [x for v in given.values() for x in (v if isinstance(v, list) else [v])]
+        query = select + "".join(f" {'AND' if n else 'WHERE'} {test}" for n, test in enumerate(tests))
         with self._locked():
-            return self._db.execute(query + (f" ORDER BY {order}" if order else ""), tuple(given.values())).fetchall()
+            return self._db.execute(query + (f" ORDER BY {order}" if order else ""), args).fetchall()
 
     def failures(self, captioner_id: str | None = None, image_key: str | None = None,
                  image_id: str | None = None) -> list[dict]:
         """Recorded failures: all, or of one captioner, image content hash or gallery image id."""
-        names = ["image_key", "captioner_id", "prompt_hash", "reason", "image_id", "attempts", "updated_at"]
-        rows = self._rows(f"SELECT {', '.join(names)} FROM failures", captioner_id=captioner_id, image_key=image_key,
+        rows = self._rows("SELECT * FROM failures", captioner_id=captioner_id, image_key=image_key,
                           image_id=image_id and clean_text(image_id))
-        return [dict(zip(names, row)) for row in rows]
+        return [dict(row) for row in rows]
 
     def count(self, captioner_id: str | None = None, prompt_hash: str | None = None) -> int:
         return self._rows("SELECT COUNT(*) FROM captions", captioner_id=captioner_id, prompt_hash=prompt_hash)[0][0]
@@ -291,9 +278,7 @@ class CaptionStore:
         return iter(self.captions())
 
     def prompt_text(self, prompt_hash: str) -> str | None:
-        with self._locked():
-            row = self._db.execute("SELECT prompt FROM prompts WHERE prompt_hash=?", (prompt_hash,)).fetchone()
-        return row[0] if row else None
+        return next((row[0] for row in self._rows("SELECT prompt FROM prompts", prompt_hash=prompt_hash)), None)
 
     def captioners(self) -> list[dict]:
         """One row per (captioner id, prompt hash) in the store: counts and token sums."""
@@ -315,26 +300,18 @@ class CaptionStore:
         """Write every caption as one JSON line (with its prompt text); returns the count.
         Optionally only one captioner (an exact id, or a name such as ``openai:gpt-4o`` for all its
         settings) and prompt; failures as ``{"failure": reason, ...}`` lines."""
-        n = 0
-        prompts: dict[str, str | None] = {}
+        def wanted(row: dict) -> bool:
+            return (not captioner_id or captioner_matches(row["captioner_id"], captioner_id)) and (
+                not prompt_hash or row["prompt_hash"] == prompt_hash)
+
+        rows = [row.__dict__ for row in self.captions() if wanted(row.__dict__)]
+        prompts = {p: self.prompt_text(p) for p in dict.fromkeys(row["prompt_hash"] for row in rows)}
+        records = [row | {"prompt": prompts[row["prompt_hash"]]} for row in rows]
+        if include_failures:
+            records += [{"failure": failure.pop("reason")} | failure for failure in self.failures() if wanted(failure)]
         with atomic_file(path) as tmp, open(tmp, "w", encoding="utf-8") as out:
-            for row in self.iter_all():
-                if (captioner_id and not captioner_matches(row.captioner_id, captioner_id)) or (
-                        prompt_hash and row.prompt_hash != prompt_hash):
-                    continue
-                if row.prompt_hash not in prompts:
-                    prompts[row.prompt_hash] = self.prompt_text(row.prompt_hash)
-                record = row.__dict__ | {"prompt": prompts[row.prompt_hash]}
-                out.write(json.dumps(record, ensure_ascii=False) + "\n")
-                n += 1
-            if include_failures:
-                for failure in self.failures():
-                    if (captioner_id and not captioner_matches(failure["captioner_id"], captioner_id)) or (
-                            prompt_hash and failure["prompt_hash"] != prompt_hash):
-                        continue
-                    record = {"failure": failure.pop("reason")} | failure
-                    out.write(json.dumps(record, ensure_ascii=False) + "\n")
-        return n
+            out.writelines(json.dumps(record, ensure_ascii=False) + "\n" for record in records)
+        return len(rows)
 
     # -- many outcomes at once (batch results) ---------------------------------------------------
     def put_many(self, captioner_id: str, prompt_hash: str,
@@ -372,75 +349,46 @@ class CaptionStore:
     def record_batch_file(self, row: dict[str, Any], requests: Iterable[tuple[str, str, str | None]]) -> None:
         """Record a request file (``BATCH_FILE_COLUMNS``) and its ``(custom_id, image key, image id)``
         requests in one transaction, before the file is sent anywhere."""
-        now = time.time()
-        values = {"created_at": now, "updated_at": now} | row
+        values = dict.fromkeys(("created_at", "updated_at"), time.time()) | row
         with self._transaction() as db:
-            db.execute(f"INSERT INTO batch_files VALUES ({', '.join('?' * len(BATCH_FILE_COLUMNS))})",
-                       tuple(values.get(c) for c in BATCH_FILE_COLUMNS))
+            db.execute(f"INSERT INTO batch_files ({', '.join(values)}) VALUES ({', '.join('?' * len(values))})",
+                       tuple(values.values()))
             db.executemany("INSERT OR IGNORE INTO batch_requests VALUES (?, ?, ?, ?)",
                            ((row["file_key"], custom_id, key, image_id if image_id is None else clean_text(image_id))
                             for custom_id, key, image_id in requests))
 
     def update_batch_file(self, file_key: str, **fields: Any) -> None:
         """Set columns of one recorded request file (committed at once)."""
-        unknown = set(fields) - set(BATCH_FILE_COLUMNS)
-        if unknown:
-            raise ValueError(f"unknown batch_files columns {sorted(unknown)}")
         fields["updated_at"] = time.time()
         if fields.get("reason"):
             fields["reason"] = redact(fields["reason"])
-        self._writable()
-        with self._locked():
-            self._db.execute(f"UPDATE batch_files SET {', '.join(f'{k}=?' for k in fields)} WHERE file_key=?",
-                             (*fields.values(), file_key))
+        with self._transaction() as db:
+            db.execute(f"UPDATE batch_files SET {', '.join(f'{k}=?' for k in fields)} WHERE file_key=?",
+                       (*fields.values(), file_key))
 
     def batch_files(self, captioner_id: str | None = None, prompt_hash: str | None = None,
                     states: Iterable[str] | None = None) -> list[dict[str, Any]]:
         """Recorded request files, oldest first, optionally of one captioner and prompt and in ``states``."""
-        query, args = f"SELECT {', '.join(BATCH_FILE_COLUMNS)} FROM batch_files WHERE 1=1", []
-        if captioner_id:
-            query, args = query + " AND captioner_id=?", [*args, captioner_id]
-        if prompt_hash:
-            query, args = query + " AND prompt_hash=?", [*args, prompt_hash]
-        if states is not None:
-            states = list(states)
-            query, args = query + f" AND state IN ({','.join('?' * len(states))})", [*args, *states]
-        with self._locked():
-            rows = self._db.execute(query + " ORDER BY created_at, file_key", args).fetchall()
-        return [dict(zip(BATCH_FILE_COLUMNS, row)) for row in rows]
+        rows = self._rows("SELECT * FROM batch_files", "created_at, file_key", captioner_id=captioner_id or None,
+                          prompt_hash=prompt_hash or None, state=None if states is None else list(states))
+        return [dict(row) for row in rows]
 
     def batch_requests(self, file_key: str) -> list[dict[str, Any]]:
         """The ``custom_id``, ``image_key`` and ``image_id`` of each request of one recorded file."""
-        with self._locked():
-            rows = self._db.execute("SELECT custom_id, image_key, image_id FROM batch_requests WHERE file_key=?",
-                                    (file_key,)).fetchall()
-        return [{"custom_id": c, "image_key": k, "image_id": i} for c, k, i in rows]
+        return [dict(row) for row in self._rows("SELECT custom_id, image_key, image_id FROM batch_requests", file_key=file_key)]
 
     def requests_by_custom_id(self, custom_ids: Iterable[str]) -> dict[str, list[dict[str, Any]]]:
         """Every recorded request with one of ``custom_ids``, with its file's captioner id and prompt hash."""
-        ids = list(dict.fromkeys(custom_ids))
         found: dict[str, list[dict[str, Any]]] = {}
-        with self._locked():
-            for start in range(0, len(ids), 500):
-                chunk = ids[start:start + 500]
-                rows = self._db.execute(
-                    "SELECT r.custom_id, r.image_key, r.image_id, f.captioner_id, f.prompt_hash, f.file_key, f.state "
-                    "FROM batch_requests r JOIN batch_files f ON f.file_key = r.file_key "
-                    f"WHERE r.custom_id IN ({','.join('?' * len(chunk))})", chunk).fetchall()
-                for c, k, i, cap, ph, sha, state in rows:
-                    found.setdefault(c, []).append({"image_key": k, "image_id": i, "captioner_id": cap,
-                                                    "prompt_hash": ph, "file_key": sha, "state": state})
+        for row in self._rows("SELECT custom_id, image_key, image_id, captioner_id, prompt_hash, file_key, state FROM "
+                              "batch_requests JOIN batch_files USING (file_key)", custom_id=list(dict.fromkeys(custom_ids))):
+            found.setdefault(row["custom_id"], []).append({k: row[k] for k in row.keys() if k != "custom_id"})
         return found
 
     def covered_keys(self, captioner_id: str, prompt_hash: str, states: Iterable[str] = OPEN_BATCH_STATES) -> set[str]:
         """Image keys in recorded request files of one captioner and prompt that are still open."""
-        states = list(states)
-        with self._locked():
-            rows = self._db.execute(
-                "SELECT r.image_key FROM batch_requests r JOIN batch_files f ON f.file_key = r.file_key "
-                f"WHERE f.captioner_id=? AND f.prompt_hash=? AND f.state IN ({','.join('?' * len(states))})",
-                (captioner_id, prompt_hash, *states)).fetchall()
-        return {row[0] for row in rows}
+        return {row[0] for row in self._rows("SELECT image_key FROM batch_requests JOIN batch_files USING (file_key)",
+                                             captioner_id=captioner_id, prompt_hash=prompt_hash, state=list(states))}
 
     # -- the run ledger --------------------------------------------------------------------------
     def record_run(self, kind: str, captioner_id: str, prompt_hash: str, started_at: float, *, requested: int = 0,
@@ -458,10 +406,8 @@ class CaptionStore:
 
     def runs(self, captioner_id: str | None = None) -> list[dict[str, Any]]:
         """The ledger, oldest first (optionally one captioner: a full id or a name such as ``openai:gpt-4o``)."""
-        with self._locked():
-            rows = self._db.execute(f"SELECT {', '.join(RUN_COLUMNS)} FROM runs ORDER BY run_id").fetchall()
-        out = [dict(zip(RUN_COLUMNS, row)) for row in rows]
-        return [r for r in out if not captioner_id or captioner_matches(r["captioner_id"], captioner_id)]
+        rows = [dict(row) for row in self._rows("SELECT * FROM runs", "run_id")]
+        return [r for r in rows if not captioner_id or captioner_matches(r["captioner_id"], captioner_id)]
 
 
 def captioner_matches(captioner_id: str, wanted: str) -> bool:
@@ -489,11 +435,7 @@ class StoreCheck:
 
     def line(self) -> str:
         counts = ", ".join(f"{n} {table}" for table, n in self.rows.items() if table in ("captions", "failures"))
-        if self.ok:
-            return f"caption store {self.path} is intact: {counts or 'empty'}"
-        return (f"caption store {self.path} is damaged ({self.problem}); it is only a cache: move it aside "
-                f"(mv {self.path} {self.path}.bad) to start afresh, or run `cgrs captions repair --store {self.path}` "
-                f"to keep what is readable")
+        return f"caption store {self.path} is intact: {counts or 'empty'}" if self.ok else _damaged(self.path, self.problem)
 
 
 def _open_readonly(path: Path) -> sqlite3.Connection:
@@ -571,13 +513,10 @@ def _salvage(db: sqlite3.Connection, table: str) -> tuple[list[str], list[tuple]
 def _padded_copy(path: Path) -> Path:
     """A copy of the damaged file (and its WAL) to read from; a truncated file is padded with zero
     pages up to the size its header declares, so the surviving pages are reachable again."""
-    import shutil
-
     copy = path.with_name(path.name + ".salvage")
-    shutil.copyfile(path, copy)
-    wal = Path(f"{path}-wal")
-    if wal.exists():
-        shutil.copyfile(wal, Path(f"{copy}-wal"))
+    for source, target in ((path, copy), (Path(f"{path}-wal"), Path(f"{copy}-wal"))):
+        if source.exists():
+            shutil.copyfile(source, target)
     header = path.read_bytes()[:100]
     if len(header) == 100 and header.startswith(b"SQLite format 3\x00"):
         page_size = int.from_bytes(header[16:18], "big")
@@ -613,7 +552,7 @@ def repair_store(path: str | Path) -> RepairReport:
     if check_store(path).ok:  # nothing to repair: the file is left as it is
         return RepairReport(path, None)
     fresh = path.with_name(path.name + ".repairing")
-    for leftover in (fresh, Path(f"{fresh}-wal"), Path(f"{fresh}-shm")):
+    for leftover in _with_sides(fresh):
         leftover.unlink(missing_ok=True)
     salvaged: dict[str, tuple[list[str], list[tuple]]] = {}
     copy = _padded_copy(path)
@@ -627,7 +566,7 @@ def repair_store(path: str | Path) -> RepairReport:
     except sqlite3.Error:
         pass  # not even the header is readable: start a fresh store
     finally:
-        for side in (copy, Path(f"{copy}-wal"), Path(f"{copy}-shm")):
+        for side in _with_sides(copy):
             side.unlink(missing_ok=True)
     kept: dict[str, int] = {}
     with CaptionStore(fresh) as store, store._transaction() as db:
@@ -645,14 +584,18 @@ def repair_store(path: str | Path) -> RepairReport:
             cursor.close()  # an open cursor would defer the close (and its WAL checkpoint)
     stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
     moved = path.with_name(f"{path.name}.damaged-{stamp}")
-    os.replace(path, moved)
-    for suffix in ("-wal", "-shm"):
-        side = Path(f"{path}{suffix}")
-        if side.exists():
-            os.replace(side, Path(f"{moved}{suffix}"))
-    os.replace(fresh, path)
-    for suffix in ("-wal", "-shm"):  # normally checkpointed away on close; if not, they travel with the file
-        side = Path(f"{fresh}{suffix}")
-        if side.exists():
-            os.replace(side, Path(f"{path}{suffix}"))
+    _move(path, moved)
+    _move(fresh, path)  # its -wal/-shm are normally checkpointed away on close; if not, they travel with it
     return RepairReport(path, moved, kept)
+
+
+def _with_sides(path: Path) -> list[Path]:
+    """A SQLite file and its -wal and -shm companions."""
+    return [path, Path(f"{path}-wal"), Path(f"{path}-shm")]
+
+
+def _move(source: Path, target: Path) -> None:
+    """Move a SQLite file with whichever of its -wal/-shm exist."""
+    for side, moved in zip(_with_sides(source), _with_sides(target)):
+        if side.exists():
+            os.replace(side, moved)
