@@ -11,6 +11,7 @@ from abc import ABC
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -87,3 +88,20 @@ class Captioner(ABC):
 
 
 CAPTIONERS: Registry[Captioner] = Registry("captioner")
+
+
+def id_value(value: Any) -> str:
+    """A setting as written in a captioner id: ``true``/``false``, ``0`` for ``0.0``, else ``str``."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    return str(int(value)) if isinstance(value, float) and value.is_integer() else str(value)
+
+
+def downscale(image, longest_side: int | None):
+    """A PIL image brought down to ``longest_side`` (never up; None: as it is)."""
+    if not longest_side or max(image.size) <= longest_side:
+        return image
+    from PIL import Image
+
+    scale = longest_side / max(image.size)
+    return image.resize((max(1, round(image.width * scale)), max(1, round(image.height * scale))), Image.Resampling.LANCZOS)

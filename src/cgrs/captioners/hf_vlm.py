@@ -28,7 +28,7 @@ from ..data.images import load_image
 from ..errors import DataError, ImageLoadError, ModelLoadError
 from ..fingerprint import hub_revision, weights_fingerprint
 from ..registry import Options
-from .base import CAPTIONERS, Captioner, CaptionJob, CaptionOutcome
+from .base import CAPTIONERS, Captioner, CaptionJob, CaptionOutcome, downscale, id_value
 from .prompts import PAPER_MAX_TOKENS, PAPER_PROMPT
 from .runner import CaptionAbort
 
@@ -61,14 +61,6 @@ class TransformersOptions(Options):
     chat_template: str | None = None     # a Jinja template (or a file) for a processor without one
     trust_remote_code: bool = False
     attn_implementation: str | None = None
-
-
-def _fmt(value: Any) -> str:
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, float) and value.is_integer():
-        return str(int(value))
-    return str(value)
 
 
 def _model_type(model: str, revision: str | None, trust_remote_code: bool) -> tuple[str, str | None]:
@@ -126,15 +118,15 @@ class TransformersCaptioner(Captioner):
             name = f"{folder.resolve().name}#{weights_fingerprint(folder, length=10)}"
         else:  # the commit the hub resolved the revision to: new weights under the same name get a new id
             name = f"{c.model}@{self._commit or weights_fingerprint(c.model, c.revision)}"
-        parts = [f"max_new_tokens={c.max_new_tokens}", f"do_sample={_fmt(c.do_sample)}"]
+        parts = [f"max_new_tokens={c.max_new_tokens}", f"do_sample={id_value(c.do_sample)}"]
         if c.do_sample:
-            parts += [f"temperature={_fmt(c.temperature)}", f"top_p={_fmt(c.top_p)}", f"seed={c.seed}"]
+            parts += [f"temperature={id_value(c.temperature)}", f"top_p={id_value(c.top_p)}", f"seed={c.seed}"]
             if c.top_k is not None:
                 parts.append(f"top_k={c.top_k}")
         if c.num_beams != 1:
             parts.append(f"num_beams={c.num_beams}")
         if c.repetition_penalty != 1.0:
-            parts.append(f"repetition_penalty={_fmt(c.repetition_penalty)}")
+            parts.append(f"repetition_penalty={id_value(c.repetition_penalty)}")
         if c.longest_side:
             parts.append(f"longest_side={c.longest_side}")
         if c.chat_template:
@@ -231,17 +223,6 @@ class TransformersCaptioner(Captioner):
                 kwargs["top_k"] = c.top_k
         return kwargs
 
-    def _open(self, job: CaptionJob):
-        image = load_image(job.path)
-        side = self.config.longest_side
-        if side and max(image.size) > side:
-            from PIL import Image
-
-            scale = side / max(image.size)
-            image = image.resize((max(1, round(image.width * scale)), max(1, round(image.height * scale))),
-                                 Image.Resampling.LANCZOS)
-        return image
-
     def _inputs(self, images: list) -> Any:
         processor = self._processor
         if self.classic:
@@ -263,7 +244,7 @@ class TransformersCaptioner(Captioner):
         images, ready = [], []
         for job in jobs:
             try:
-                images.append(self._open(job))
+                images.append(downscale(load_image(job.path), self.config.longest_side))
                 ready.append(job)
             except ImageLoadError as exc:
                 outcomes[job.key] = CaptionOutcome(job.key, error=str(exc))

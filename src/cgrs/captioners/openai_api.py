@@ -35,7 +35,7 @@ from ..data.images import load_image
 from ..errors import ImageLoadError
 from ..io import redact
 from ..registry import Options
-from .base import CAPTIONERS, Captioner, CaptionJob, CaptionOutcome
+from .base import CAPTIONERS, Captioner, CaptionJob, CaptionOutcome, downscale, id_value
 from .prompts import PAPER_MAX_TOKENS, PAPER_PROMPT
 from .ratelimit import REAL_CLOCK, WindowLimiter
 from .runner import CaptionAbort
@@ -81,13 +81,7 @@ class OpenAIOptions(Options):
 
 def image_data_url(path: Path, longest_side: int = 768, quality: int = 90) -> tuple[str, tuple[int, int]]:
     """The image as a ``data:image/jpeg;base64,...`` URL, downscaled to ``longest_side``; and its size."""
-    image = load_image(path)
-    if max(image.size) > longest_side:
-        scale = longest_side / max(image.size)
-        size = (max(1, round(image.width * scale)), max(1, round(image.height * scale)))
-        from PIL import Image
-
-        image = image.resize(size, Image.Resampling.LANCZOS)
+    image = downscale(load_image(path), longest_side)
     buffer = io.BytesIO()
     image.save(buffer, format="JPEG", quality=quality)
     return "data:image/jpeg;base64," + base64.b64encode(buffer.getvalue()).decode("ascii"), image.size
@@ -159,9 +153,9 @@ class OpenAICaptioner(Captioner):
 
     def _make_id(self) -> str:
         c = self.config
-        parts = [f"max_tokens={c.max_tokens}", f"temperature={_fmt(c.temperature)}",
+        parts = [f"max_tokens={c.max_tokens}", f"temperature={id_value(c.temperature)}",
                  f"longest_side={c.longest_side}", f"jpeg_quality={c.jpeg_quality}"]
-        parts += [f"{name}={_fmt(getattr(c, name))}" for name in ("top_p", "seed", "detail", "tag")
+        parts += [f"{name}={id_value(getattr(c, name))}" for name in ("top_p", "seed", "detail", "tag")
                   if getattr(c, name) is not None]
         return f"openai:{c.model}?" + "&".join(parts)
 
@@ -221,19 +215,14 @@ class OpenAICaptioner(Captioner):
     # -- one image ------------------------------------------------------------------------------
     def _request(self, data_url: str) -> dict[str, Any]:
         c = self.config
-        image_part: dict[str, Any] = {"url": data_url}
-        if c.detail:
-            image_part["detail"] = c.detail
+        image_part = {"url": data_url} | ({"detail": c.detail} if c.detail else {})
         request: dict[str, Any] = {
             "model": c.model,
             "messages": [{"role": "user", "content": [{"type": "text", "text": self.prompt},
                                                       {"type": "image_url", "image_url": image_part}]}],
             c.max_tokens_param: c.max_tokens,
         }
-        for name in ("temperature", "top_p", "seed"):
-            if getattr(c, name) is not None:
-                request[name] = getattr(c, name)
-        return request
+        return request | {name: getattr(c, name) for name in ("temperature", "top_p", "seed") if getattr(c, name) is not None}
 
     async def acaption(self, job: CaptionJob) -> CaptionOutcome:
         """One image, retried as the module says; its failure reason and a stop message are redacted."""
@@ -338,11 +327,7 @@ class OpenAICaptioner(Captioner):
 
     def _classify(self, exc) -> Exception:
         status = exc.status_code
-        body = exc.body if isinstance(exc.body, dict) else {}
-        error = body.get("error", body) if isinstance(body.get("error", body), dict) else {}
-        message = str(error.get("message") or exc.message or "")[:300]
-        code = error.get("code")
-        reason = f"HTTP {status}: {message}" + (f" ({code})" if code else "")
+        reason, code = status_reason(exc)
         retry_after = _retry_after(exc.response.headers) if exc.response is not None else None
         if status == 429 and code == "insufficient_quota":
             return CaptionAbort(f"openai captioner: {reason}; the account has no quota left")
@@ -385,6 +370,14 @@ class OpenAICaptioner(Captioner):
         self._state = None
 
 
+def status_reason(exc) -> tuple[str, str | None]:
+    """``HTTP <status>: <message> (<code>)`` of an ``openai.APIStatusError``, and the error code."""
+    body = exc.body if isinstance(exc.body, dict) else {}
+    error = body.get("error", body) if isinstance(body.get("error", body), dict) else {}
+    code = error.get("code")
+    return f"HTTP {exc.status_code}: {str(error.get('message') or exc.message or '')[:300]}" + (f" ({code})" if code else ""), code
+
+
 def _retry_after(headers) -> float | None:
     """Seconds from ``retry-after-ms`` or ``Retry-After`` (seconds or an HTTP date)."""
     for name, divisor in (("retry-after-ms", 1000.0), ("retry-after", 1.0)):
@@ -401,12 +394,6 @@ def _retry_after(headers) -> float | None:
         except (TypeError, ValueError, IndexError):
             pass
     return None
-
-
-def _fmt(value: Any) -> str:
-    if isinstance(value, float) and value.is_integer():
-        return str(int(value))
-    return str(value)
 
 
 @CAPTIONERS.register("openai", "OpenAI-compatible chat completions (GPT-4o, vLLM, Ollama, ...): openai:<model>",

@@ -40,8 +40,8 @@ from ..data.dataset import GalleryImage
 from ..errors import DataError, ImageLoadError
 from ..io import atomic_file, file_sha256, lone_surrogate
 from .base import CaptionJob, CaptionOutcome
-from .openai_api import OpenAICaptioner, image_data_url
-from .runner import CaptionAbort, Price, jobs_for, pending_jobs
+from .openai_api import OpenAICaptioner, image_data_url, status_reason
+from .runner import CaptionAbort, CaptionRunReport, Price, commit_outcomes, jobs_for, pending_jobs
 from .store import OPEN_BATCH_STATES, CaptionStore
 
 ENDPOINT = "/v1/chat/completions"
@@ -173,11 +173,15 @@ def parse_result_line(record: Any) -> tuple[str, CaptionOutcome]:
     return custom_id, CaptionOutcome(custom_id, error=f"no result (status {status})")
 
 
-def _jsonl(text: str, where: str) -> Iterator[tuple[int, dict]]:
-    for number, raw in enumerate(text.splitlines(), 1):
-        if raw.strip():
+def _jsonl(raw: bytes, where: str, errors: str = "strict") -> Iterator[tuple[str, Any]]:
+    """(``<where> line <n>``, record) of each line that is not blank; a line that is not UTF-8 (with
+    ``errors="strict"``) or not JSON raises ``DataError`` naming it."""
+    for number, line in enumerate(raw.split(b"\n"), 1):
+        if line.strip():
             try:
-                yield number, json.loads(raw)
+                yield f"{where} line {number}", json.loads(line.decode("utf-8", errors))
+            except UnicodeDecodeError as exc:
+                raise DataError(f"{where} line {number}: not UTF-8 ({exc.reason} at byte {exc.start})") from None
             except ValueError as exc:
                 raise DataError(f"{where} line {number}: not JSON ({exc})") from None
 
@@ -185,25 +189,16 @@ def _jsonl(text: str, where: str) -> Iterator[tuple[int, dict]]:
 # -- reports ----------------------------------------------------------------------------------------
 
 @dataclass
-class BatchReport:
-    """What one ``submit`` / ``poll`` call did, and where the job stands."""
+class BatchReport(CaptionRunReport):
+    """What one ``submit`` / ``poll`` call did, and where the job stands: the counts of a live run
+    (``requested`` and ``cached`` by submit; captions, failures, tokens and the cost at batch rates of
+    the results this call committed), and the batches."""
 
-    requested: int = 0                  # distinct images asked for (submit)
-    cached: int = 0                     # already captioned
     submitted_files: int = 0            # batches created by this call
     submitted_requests: int = 0
     finished_batches: int = 0           # batches whose results this call committed
-    captioned: int = 0                  # new captions committed by this call
-    failed: int = 0                     # failures recorded by this call
-    prompt_tokens: int = 0              # usage of the result lines committed by this call
-    completion_tokens: int = 0
     open_batches: int = 0               # batches still running after this call
     open_requests: int = 0
-    failures: list[tuple[str, str]] = field(default_factory=list)  # (image id, reason)
-    cost: float | None = None           # of this call's tokens at batch rates, when a price is known
-
-    def as_dict(self) -> dict:
-        return {k: v for k, v in self.__dict__.items() if k != "failures"} | {"failures": self.failures[:50]}
 
 
 @dataclass
@@ -270,28 +265,25 @@ class BatchJob:
                 f"openai batch: cannot reach {self.captioner.url} to {what}: {exc}{cause}; everything done so far "
                 f"is recorded, rerun the same command to go on")) from None
         except openai.APIStatusError as exc:
-            body = exc.body if isinstance(exc.body, dict) else {}
-            error = body.get("error", body) if isinstance(body.get("error", body), dict) else {}
             hint = f"; check the key in ${self.captioner.config.api_key_env}" if exc.status_code in (401, 403) else ""
-            raise CaptionAbort(self.captioner.redact(f"openai batch: {what} failed: HTTP {exc.status_code}: "
-                                                     f"{str(error.get('message') or exc.message)[:300]}{hint}")) from None
+            raise CaptionAbort(self.captioner.redact(f"openai batch: {what} failed: {status_reason(exc)[0]}{hint}")) from None
 
     # -- planning -------------------------------------------------------------------------------
-    def _todo(self, images: Iterable[GalleryImage]) -> tuple[list[CaptionJob], list[CaptionJob], set[str]]:
+    def _todo(self, images: Iterable[GalleryImage]) -> tuple[list[CaptionJob], list[CaptionJob], list[CaptionJob]]:
+        """(each distinct image, those the store lacks, those of them in no open batch)."""
         jobs = jobs_for(images)
         missing = pending_jobs(self.captioner, jobs, self.store)
         covered = self.store.covered_keys(self.captioner.id, self.captioner.prompt_hash)
-        return jobs, [j for j in missing if j.key not in covered], covered
+        return jobs, missing, [j for j in missing if j.key not in covered]
 
     def to_submit(self, images: Iterable[GalleryImage]) -> int:
         """How many images ``submit`` would encode now (not in the store, not in an open batch)."""
-        return len(self._todo(images)[1])
+        return len(self._todo(images)[2])
 
     def plan(self, images: Iterable[GalleryImage], price: Price | None = None, sample: int = 16) -> BatchPlan:
         """Count what ``submit`` would send, estimate its files from a sample of encoded lines, and
         price it at batch and live rates. Sends nothing, writes nothing."""
-        jobs, todo, covered = self._todo(images)
-        missing_keys = {j.key for j in pending_jobs(self.captioner, jobs, self.store)}
+        jobs, missing, todo = self._todo(images)
         lines, example = [], None
         for job in todo[:sample]:
             try:
@@ -305,9 +297,9 @@ class BatchJob:
         per_line = sum(lines) / len(lines) if lines else 0
         est_bytes = int(per_line * len(todo))
         per_file = max(1, min(self.config.max_requests_per_file, int(self.config.max_bytes_per_file // per_line) if per_line else 1))
-        files = -(-len(todo) // per_file) if todo else 0
+        files = -(-len(todo) // per_file)
         prompt_tokens, completion_tokens = self.captioner.estimate_tokens()
-        plan = BatchPlan(self.captioner.id, len(jobs), len(jobs) - len(missing_keys), len(missing_keys & covered),
+        plan = BatchPlan(self.captioner.id, len(jobs), len(jobs) - len(missing), len(missing) - len(todo),
                          len(todo), files, est_bytes, prompt_tokens * len(todo), completion_tokens * len(todo),
                          example_request=example)
         if price is not None:
@@ -349,9 +341,7 @@ class BatchJob:
                     requests.append((job.key, job.key, job.image_id))
                     size += len(line)
                 if bad:
-                    _, failed = self.store.put_many(self.captioner.id, self.captioner.prompt_hash, bad)
-                    report.failed += len(failed)
-                    report.failures += [(image_id or o.key, o.error or "") for o, image_id in failed]
+                    commit_outcomes(self.store, self.captioner.id, self.captioner.prompt_hash, bad, report)
                 if progress:
                     progress(len(chunk))
         if handle is not None:
@@ -378,9 +368,8 @@ class BatchJob:
         """Poll the recorded batches (committing finished ones), finish any submission a kill
         interrupted, then submit every image neither in the store nor in an open batch."""
         report = self.poll()
-        jobs, todo, _ = self._todo(images)
-        report.requested = len(jobs)
-        report.cached = len(jobs) - len(pending_jobs(self.captioner, jobs, self.store))
+        jobs, missing, todo = self._todo(images)
+        report.requested, report.cached = len(jobs), len(jobs) - len(missing)
         self.store.remember_prompt(self.captioner.prompt_hash, self.captioner.prompt)
         for tmp, requests in self._parts(todo, report, progress):
             row = self._record_part(tmp, requests, "planned")
@@ -439,12 +428,10 @@ class BatchJob:
         (nothing is uploaded); recorded as ``local`` so ``import_results`` knows their keys."""
         folder = Path(folder)
         folder.mkdir(parents=True, exist_ok=True)
-        jobs = jobs_for(images)
-        todo = pending_jobs(self.captioner, jobs, self.store)
+        todo = pending_jobs(self.captioner, jobs_for(images), self.store)
         self.store.remember_prompt(self.captioner.prompt_hash, self.captioner.prompt)
-        report = BatchReport()
         return [Path(self._record_part(tmp, requests, "local", folder)["path"])
-                for tmp, requests in self._parts(todo, report, progress)]
+                for tmp, requests in self._parts(todo, BatchReport(), progress)]
 
     # -- polling --------------------------------------------------------------------------------
     def poll(self) -> BatchReport:
@@ -495,10 +482,6 @@ class BatchJob:
         rows = self.store.batch_files(self.captioner.id, self.captioner.prompt_hash, states=OPEN_BATCH_STATES)
         report.open_batches, report.open_requests = len(rows), sum(r["n_requests"] for r in rows)
 
-    def _download(self, file_id: str) -> str:
-        content = self._call(f"download {file_id}", self.client.files.content, file_id)
-        return content.content.decode("utf-8", errors="replace")
-
     def _collect(self, row: dict, batch: Any, report: BatchReport) -> None:
         """Commit every result line of a finished batch; requests without one fail with the batch's reason."""
         started = time.time()
@@ -506,7 +489,8 @@ class BatchJob:
         results: dict[str, CaptionOutcome] = {}
         for file_id in (batch.output_file_id, batch.error_file_id):  # successes first: they win
             if file_id:
-                for _, record in _jsonl(self._download(file_id), f"batch {batch.id} file {file_id}"):
+                content = self._call(f"download {file_id}", self.client.files.content, file_id).content
+                for _, record in _jsonl(content, f"batch {batch.id} file {file_id}", errors="replace"):
                     try:
                         custom_id, outcome = parse_result_line(record)
                     except ValueError:
@@ -520,36 +504,22 @@ class BatchJob:
             outcome.key = request["image_key"]
             outcome.error = outcome.error and self.captioner.redact(outcome.error)
             outcomes.append((outcome, request["image_id"]))
-        written, failed = self.store.put_many(self.captioner.id, self.captioner.prompt_hash, outcomes)
-        prompt_tokens = sum(o.prompt_tokens or 0 for o, _ in outcomes)
-        completion_tokens = sum(o.completion_tokens or 0 for o, _ in outcomes)
-        self.store.record_run("batch", self.captioner.id, self.captioner.prompt_hash, started, requested=len(requests),
-                              captioned=written, failed=len(failed), prompt_tokens=prompt_tokens,
-                              completion_tokens=completion_tokens, batch_id=batch.id,
-                              note=f"{batch.status}; file {row['file_key']}", done_file=row["file_key"])
+        commit_outcomes(self.store, self.captioner.id, self.captioner.prompt_hash, outcomes, report, kind="batch",
+                        started_at=started, batch_id=batch.id, note=f"{batch.status}; file {row['file_key']}",
+                        done_file=row["file_key"])
         if batch.status != "completed":
             self.store.update_batch_file(row["file_key"], reason=reason)
         report.finished_batches += 1
-        report.captioned += written
-        report.failed += len(failed)
-        report.failures += [(image_id or o.key, o.error or "") for o, image_id in failed]
-        report.prompt_tokens += prompt_tokens
-        report.completion_tokens += completion_tokens
 
 
 def _batch_reason(batch: Any) -> str:
     """Why a request of this finished batch has no result line."""
-    resubmit = "`cgrs captions batch submit` resubmits it"
-    if batch.status == "failed":
-        errors = getattr(getattr(batch, "errors", None), "data", None) or []
-        first = f"{errors[0].code}: {errors[0].message}" if errors else "no reason given"
-        more = f" (and {len(errors) - 1} more)" if len(errors) > 1 else ""
-        return f"batch {batch.id} failed: {first}{more}; {resubmit}"
-    if batch.status == "expired":
-        return f"batch {batch.id} expired (24 h window) before this request ran; {resubmit}"
-    if batch.status == "cancelled":
-        return f"batch {batch.id} was cancelled before this request ran; {resubmit}"
-    return f"batch {batch.id} {batch.status} without a result for this request; {resubmit}"
+    errors = getattr(getattr(batch, "errors", None), "data", None) or []
+    first = f"{errors[0].code}: {errors[0].message}" if errors else "no reason given"
+    why = {"failed": f"failed: {first}" + (f" (and {len(errors) - 1} more)" if len(errors) > 1 else ""),
+           "expired": "expired (24 h window) before this request ran",
+           "cancelled": "was cancelled before this request ran"}.get(batch.status, f"{batch.status} without a result for this request")
+    return f"batch {batch.id} {why}; `cgrs captions batch submit` resubmits it"
 
 
 # -- importing (vllm run-batch) -------------------------------------------------------------------------
@@ -598,16 +568,7 @@ def import_results(path: str | Path, store: CaptionStore, captioner_id: str | No
     except OSError as exc:
         raise DataError(f"cannot read batch output file {path}: {exc}") from None
     parsed: list[tuple[str, str, CaptionOutcome]] = []
-    for number, line in enumerate(raw.split(b"\n"), 1):
-        where = f"{path} line {number}"
-        if not line.strip():
-            continue
-        try:
-            record = json.loads(line.decode("utf-8"))
-        except UnicodeDecodeError as exc:
-            raise DataError(f"{where}: not UTF-8 ({exc.reason} at byte {exc.start})") from None
-        except ValueError as exc:
-            raise DataError(f"{where}: not JSON ({exc})") from None
+    for where, record in _jsonl(raw, str(path)):
         try:
             custom_id, outcome = parse_result_line(record)
         except ValidationError as exc:
@@ -649,15 +610,7 @@ def import_results(path: str | Path, store: CaptionStore, captioner_id: str | No
     for (cap_id, p_hash), outcomes in groups.items():
         started = time.time()
         have = set(store.get_many([o.key for o, _ in outcomes], cap_id, p_hash))
-        written, failed = store.put_many(cap_id, p_hash, outcomes)
-        tokens = (sum(o.prompt_tokens or 0 for o, _ in outcomes), sum(o.completion_tokens or 0 for o, _ in outcomes))
-        store.record_run("import", cap_id, p_hash, started, requested=len(outcomes), captioned=written,
-                         failed=len(failed), prompt_tokens=tokens[0], completion_tokens=tokens[1], note=str(path)[:500])
-        report.captioned += written
-        report.failed += len(failed)
+        commit_outcomes(store, cap_id, p_hash, outcomes, report, kind="import", started_at=started, note=str(path)[:500])
         report.already += sum(1 for o, _ in outcomes if o.ok and o.key in have)
-        report.prompt_tokens += tokens[0]
-        report.completion_tokens += tokens[1]
         report.captioners.append(cap_id)
-        report.failures += [(image_id or o.key, o.error or "") for o, image_id in failed]
     return report

@@ -56,6 +56,24 @@ def pending_jobs(captioner: Captioner, jobs: Sequence[CaptionJob], store: Captio
     return [j for j in jobs if j.key in missing]
 
 
+def commit_outcomes(store: CaptionStore, captioner_id: str, prompt_hash: str,
+                    outcomes: list[tuple[CaptionOutcome, str | None]], report, **ledger) -> list:
+    """Commit ``(outcome, image id)`` pairs (``CaptionStore.put_many``) and add the new captions, the
+    failures (their reasons as stored), and the tokens to ``report``; with ``ledger`` (``kind``,
+    ``started_at``, ...) also write their run-ledger row. Returns the failures recorded."""
+    written, failed = store.put_many(captioner_id, prompt_hash, outcomes)
+    tokens = {name: sum(getattr(o, name) or 0 for o, _ in outcomes) for name in ("prompt_tokens", "completion_tokens")}
+    if ledger:
+        store.record_run(captioner_id=captioner_id, prompt_hash=prompt_hash, requested=len(outcomes), captioned=written,
+                         failed=len(failed), **tokens, **ledger)
+    report.captioned += written
+    report.failed += len(failed)
+    report.failures += [(image_id or o.key, o.error or "") for o, image_id in failed]
+    report.prompt_tokens += tokens["prompt_tokens"]
+    report.completion_tokens += tokens["completion_tokens"]
+    return failed
+
+
 _ATTEMPTS = re.compile(r"\s*\((gave up after \d+ attempts|not retried)\)\s*$")
 
 
@@ -92,15 +110,8 @@ def run_captioner(captioner: Captioner, images: Iterable[GalleryImage], store: C
 
     def commit(outcome: CaptionOutcome) -> None:
         job = by_key.get(outcome.key)
-        image_id = job.image_id if job else None
-        written, failed = store.put_many(captioner.id, captioner.prompt_hash, [(outcome, image_id)])
-        report.captioned += written
-        for failure, stored_id in failed:  # the reason as stored (redacted; a caption that is not text)
-            outcome = failure
-            report.failed += 1
-            report.failures.append((stored_id or outcome.key, outcome.error))
-        report.prompt_tokens += outcome.prompt_tokens or 0
-        report.completion_tokens += outcome.completion_tokens or 0
+        failed = commit_outcomes(store, captioner.id, captioner.prompt_hash, [(outcome, job and job.image_id)], report)
+        outcome = failed[0][0] if failed else outcome  # the reason as stored (redacted; a caption that is not text)
         if progress:
             progress(1)
         kind = None if outcome.ok else failure_kind(outcome.error or "")
