@@ -91,24 +91,18 @@ class TransformersCaptioner(Captioner):
     is_async = False
 
     def __init__(self, config: TransformersOptions) -> None:
-        prompt = config.prompt
         self.config = config
         self.batch_size = config.batch_size
         self.model_type, self._commit = _model_type(config.model, config.revision, config.trust_remote_code)
         self.classic = self.model_type in CLASSIC_MODEL_TYPES
-        if self.classic:
-            if prompt and prompt != PAPER_PROMPT and config.prefix is None:
-                self.prompt = prompt
-            else:
-                if prompt and prompt != PAPER_PROMPT:
-                    log.warning("%s takes no instruction; using prefix=%r, not the prompt", self.model_type, config.prefix)
-                self.prompt = config.prefix or ""
-        else:
-            self.prompt = prompt or PAPER_PROMPT
+        self.prompt = config.prompt or PAPER_PROMPT
+        if self.classic:  # no instruction: the prompt (unless the paper's) is the text the caption continues
+            own = bool(config.prompt) and config.prompt != PAPER_PROMPT
+            if own and config.prefix is not None:
+                log.warning("%s takes no instruction; using prefix=%r, not the prompt", self.model_type, config.prefix)
+            self.prompt = config.prompt if own and config.prefix is None else config.prefix or ""
         self.id = self._make_id()
-        self._model = None
-        self._processor = None
-        self._device = None
+        self._model = self._processor = self._device = None
 
     # -- identity -------------------------------------------------------------------------------
     def _make_id(self) -> str:
@@ -187,8 +181,7 @@ class TransformersCaptioner(Captioner):
         kwargs = dict(common, **{dtype_key: dtype})
         if c.attn_implementation:
             kwargs["attn_implementation"] = c.attn_implementation
-        model = None
-        errors = []
+        model, errors = None, []
         for class_name in ("AutoModelForImageTextToText", "AutoModelForVision2Seq", "AutoModelForCausalLM"):
             auto = getattr(transformers, class_name, None)
             if auto is None:
@@ -276,8 +269,7 @@ class TransformersCaptioner(Captioner):
         return [outcomes[job.key] for job in jobs]
 
     def close(self) -> None:
-        self._model = None
-        self._processor = None
+        self._model = self._processor = None
 
 
 @CAPTIONERS.register("transformers", "local VLM via transformers (Qwen2-VL, SmolVLM, LLaVA, BLIP, GIT): transformers:<hub id or folder>",

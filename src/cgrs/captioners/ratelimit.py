@@ -37,10 +37,6 @@ class WindowLimiter:
     """
 
     def __init__(self, limit: float, window_s: float = 60.0, clock: SimpleNamespace = REAL_CLOCK) -> None:
-        if limit <= 0:
-            raise ValueError(f"rate limit must be positive, got {limit}")
-        if window_s <= 0:
-            raise ValueError(f"rate window must be positive, got {window_s}")
         self.limit = float(limit)
         self.window_s = float(window_s)
         self._clock = clock

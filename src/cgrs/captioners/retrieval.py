@@ -44,7 +44,8 @@ from .base import CAPTIONERS, Captioner, CaptionJob, CaptionOutcome, EmbeddingLo
 from .prompts import PAPER_PROMPT
 
 DEFAULT_REFERENCE_DIR = Path(__file__).resolve().parent.parent / "assets" / "reference"
-REFERENCE_FILES = ("reference.json", "keys.txt", "captions.json", "image_emb.npy", "caption_emb.npy", "caption_lite.npy")
+EMBEDDINGS = ("image_emb", "caption_emb", "caption_lite")  # each saved as <name>.npy (float16)
+REFERENCE_FILES = ("reference.json", "keys.txt", "captions.json", *(f"{name}.npy" for name in EMBEDDINGS))
 
 
 class RetrievalSettings(Options):
@@ -82,8 +83,8 @@ class ReferenceSet:
         digest = hashlib.sha256()
         digest.update("\n".join(self.keys).encode())
         digest.update(json.dumps({"captions": self.captions, "images": self.image_captions}, ensure_ascii=False).encode())
-        for array in (self.image_emb, self.caption_emb, self.caption_lite):
-            digest.update(np.ascontiguousarray(array.astype(np.float16)).tobytes())
+        for name in EMBEDDINGS:
+            digest.update(np.ascontiguousarray(getattr(self, name).astype(np.float16)).tobytes())
         return digest.hexdigest()
 
     def save(self, folder: str | Path) -> dict:
@@ -93,9 +94,8 @@ class ReferenceSet:
         (folder / "keys.txt").write_text("".join(k + "\n" for k in self.keys), encoding="utf-8")
         (folder / "captions.json").write_text(
             json.dumps({"captions": self.captions, "images": self.image_captions}, ensure_ascii=False), encoding="utf-8")
-        np.save(folder / "image_emb.npy", self.image_emb.astype(np.float16))
-        np.save(folder / "caption_emb.npy", self.caption_emb.astype(np.float16))
-        np.save(folder / "caption_lite.npy", self.caption_lite.astype(np.float16))
+        for name in EMBEDDINGS:
+            np.save(folder / f"{name}.npy", getattr(self, name).astype(np.float16))
         (folder / "reference.json").write_text(json.dumps(self.meta, indent=2) + "\n", encoding="utf-8")
         self.folder = folder
         return self.meta
@@ -114,9 +114,7 @@ class ReferenceSet:
             raise ModelLoadError(f"{folder}: invalid JSON in the reference set ({exc.msg})") from exc
         keys = (folder / "keys.txt").read_text(encoding="utf-8").split()
         ref = cls(folder, meta, keys, captions_doc["captions"], captions_doc["images"],
-                  np.load(folder / "image_emb.npy").astype(np.float32),
-                  np.load(folder / "caption_emb.npy").astype(np.float32),
-                  np.load(folder / "caption_lite.npy").astype(np.float32))
+                  *(np.load(folder / f"{name}.npy").astype(np.float32) for name in EMBEDDINGS))
         n, m = len(ref.keys), len(ref.captions)
         if not (len(ref.image_captions) == n == len(ref.image_emb)) or not (len(ref.caption_emb) == m == len(ref.caption_lite)):
             raise ModelLoadError(f"{folder}: reference files disagree on sizes ({n} keys, {len(ref.image_emb)} image "
@@ -135,15 +133,13 @@ def distinct_captions(captions: Sequence[Sequence[str]]) -> tuple[list[str], lis
     texts: list[str] = []
     per_image: list[list[int]] = []
     for caps in captions:
-        ids: list[int] = []
+        ids: dict[int, None] = {}
         for caption in caps:
-            norm = normalize_sentence(caption)
-            if norm not in distinct:
-                distinct[norm] = len(texts)
+            number = distinct.setdefault(normalize_sentence(caption), len(texts))
+            if number == len(texts):
                 texts.append(caption)
-            if distinct[norm] not in ids:
-                ids.append(distinct[norm])
-        per_image.append(ids)
+            ids[number] = None
+        per_image.append(list(ids))
     return texts, per_image
 
 
@@ -249,10 +245,8 @@ def transfer_captions(query_emb: np.ndarray, ref: ReferenceSet, settings: Retrie
                 cols = [pos[c] for c in ref.image_captions[n]]
                 score += w[j] * sim_cc[:, cols].max(axis=1)
             score = score / w.sum()
-        elif settings.rule == "cross":
+        else:  # cross
             score = np.zeros(len(cand))
-        else:
-            raise CgrsError(f"unknown caption-transfer rule {settings.rule!r}; known: consensus, vote, cross")
         if settings.rule == "cross" or settings.cross_weight:
             cross = ref.caption_lite[cand_arr] @ query_emb[i]
             weight = 1.0 if settings.rule == "cross" else settings.cross_weight
@@ -286,7 +280,7 @@ class RetrievalCaptioner(Captioner):
             folder = self.reference.meta.get("encoder_folder", "default")
             use_default = folder == "default" or not Path(folder).is_dir()
             encoder = LiteEncoder(DEFAULT_LITE_DIR if use_default else Path(folder), device=device)
-        if _weights_hash(encoder.id) != _weights_hash(self.reference.meta.get("encoder", "")):
+        if not self.can_use(encoder):
             raise ModelLoadError(f"{self.reference.folder}: reference set was built with encoder "
                                  f"{self.reference.meta.get('encoder')!r}, not {encoder.id!r}; rebuild it "
                                  "(cgrs.captioners.retrieval.build_reference_from_data or `cgrs train`)")

@@ -155,16 +155,10 @@ def _ledger(store: CaptionStore, captioner: Captioner, report: CaptionRunReport,
 
 
 async def _run_async(captioner: Captioner, jobs: list[CaptionJob], commit: Callable[[CaptionOutcome], None]) -> None:
-    queue: asyncio.Queue[CaptionJob] = asyncio.Queue()
-    for job in jobs:
-        queue.put_nowait(job)
+    pending = iter(jobs)  # shared by the workers: each takes the next job when it is free
 
     async def worker() -> None:
-        while True:
-            try:
-                job = queue.get_nowait()
-            except asyncio.QueueEmpty:
-                return
+        for job in pending:
             try:
                 outcome = await captioner.acaption(job)
             except CaptionAbort:
@@ -281,9 +275,7 @@ def plan_captioning(captioner: Captioner, images: Iterable[GalleryImage], store:
     plan = CaptionPlan(captioner.id, captioner.prompt_hash, len(jobs), len(jobs) - len(todo), len(todo), len(failed))
     estimate = captioner.estimate_tokens()
     if estimate is not None:
-        prompt_tokens, completion_tokens = estimate
-        plan.est_prompt_tokens = prompt_tokens * len(todo)
-        plan.est_completion_tokens = completion_tokens * len(todo)
+        plan.est_prompt_tokens, plan.est_completion_tokens = (tokens * len(todo) for tokens in estimate)
         if price is not None:
             plan.est_cost = price.cost(plan.est_prompt_tokens, plan.est_completion_tokens)
     return plan

@@ -282,18 +282,13 @@ class CaptionStore:
 
     def captioners(self) -> list[dict]:
         """One row per (captioner id, prompt hash) in the store: counts and token sums."""
-        with self._locked():
-            rows = self._db.execute(
-                "SELECT captioner_id, prompt_hash, COUNT(*), COALESCE(SUM(prompt_tokens), 0), "
-                "COALESCE(SUM(completion_tokens), 0) FROM captions GROUP BY captioner_id, prompt_hash ORDER BY captioner_id"
-            ).fetchall()
-            failed = dict(((c, p), n) for c, p, n in self._db.execute(
-                "SELECT captioner_id, prompt_hash, COUNT(*) FROM failures GROUP BY captioner_id, prompt_hash").fetchall())
-        out = [{"captioner_id": c, "prompt_hash": p, "captions": n, "prompt_tokens": pt, "completion_tokens": ct,
-                "failures": failed.pop((c, p), 0)} for c, p, n, pt, ct in rows]
-        out += [{"captioner_id": c, "prompt_hash": p, "captions": 0, "prompt_tokens": 0, "completion_tokens": 0,
-                 "failures": n} for (c, p), n in failed.items()]
-        return out
+        rows = self._rows(
+            "SELECT captioner_id, prompt_hash, SUM(n) AS captions, SUM(pt) AS prompt_tokens, SUM(ct) AS completion_tokens, "
+            "SUM(f) AS failures FROM (SELECT captioner_id, prompt_hash, 1 AS n, COALESCE(prompt_tokens, 0) AS pt, "
+            "COALESCE(completion_tokens, 0) AS ct, 0 AS f FROM captions UNION ALL "
+            "SELECT captioner_id, prompt_hash, 0, 0, 0, 1 FROM failures) GROUP BY captioner_id, prompt_hash",
+            "captioner_id, prompt_hash")
+        return [dict(row) for row in rows]
 
     def export_jsonl(self, path: str | Path, captioner_id: str | None = None, prompt_hash: str | None = None,
                      include_failures: bool = False) -> int:
