@@ -25,6 +25,7 @@ import json
 import os
 import shutil
 import sqlite3
+import sys
 import threading
 import time
 import urllib.parse
@@ -292,7 +293,7 @@ class CaptionStore:
 
     def export_jsonl(self, path: str | Path, captioner_id: str | None = None, prompt_hash: str | None = None,
                      include_failures: bool = False) -> int:
-        """Write every caption as one JSON line (with its prompt text); returns the count.
+        """Write every caption as one JSON line (with its prompt text) to ``path`` (``-``: stdout); returns the count.
         Optionally only one captioner (an exact id, or a name such as ``openai:gpt-4o`` for all its
         settings) and prompt; failures as ``{"failure": reason, ...}`` lines."""
         def wanted(row: dict) -> bool:
@@ -304,8 +305,12 @@ class CaptionStore:
         records = [row | {"prompt": prompts[row["prompt_hash"]]} for row in rows]
         if include_failures:
             records += [{"failure": failure.pop("reason")} | failure for failure in self.failures() if wanted(failure)]
+        lines = [json.dumps(record, ensure_ascii=False) + "\n" for record in records]
+        if str(path) == "-":
+            sys.stdout.writelines(lines)
+            return len(rows)
         with atomic_file(path) as tmp, open(tmp, "w", encoding="utf-8") as out:
-            out.writelines(json.dumps(record, ensure_ascii=False) + "\n" for record in records)
+            out.writelines(lines)
         return len(rows)
 
     # -- many outcomes at once (batch results) ---------------------------------------------------

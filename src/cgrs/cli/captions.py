@@ -172,9 +172,8 @@ def caption(flags: dict, data: dict, gallery_only: GalleryOnlyOpt = False,
     with progress_bars() as bars:
         report = pipe.caption(images, bars("caption", plan.to_caption))
     _print_json(add_cost(report, price).as_dict())
-    usage = getattr(cap, "usage", None)
-    if usage:
-        _print_json(usage if isinstance(usage, dict) else getattr(usage, "__dict__", str(usage)))
+    if usage := getattr(cap, "usage", None):
+        _print_json(getattr(usage, "__dict__", usage))
     pipe.close()
     _fail(failure_summary(report))
 
@@ -230,18 +229,11 @@ def export(file: Annotated[Path, typer.Argument(help="JSONL file to write ('-' f
            failures: Annotated[bool, typer.Option("--failures", help="also write failures as {\"failure\": reason, ...} lines")] = False) -> None:
     """Write the caption store as JSON lines: image key and id, captioner id, prompt (hash and text),
     caption, token counts, time."""
-    import tempfile
-
     check_output_file(file, "FILE")
     with CaptionStore(_store_path(config, cache_dir, store)) as db:
-        if str(file) == "-":
-            with tempfile.TemporaryDirectory() as tmp:
-                target = Path(tmp) / "captions.jsonl"
-                db.export_jsonl(target, captioner, prompt_hash, failures)
-                sys.stdout.write(target.read_text(encoding="utf-8"))
-            return
         n = db.export_jsonl(file, captioner, prompt_hash, failures)
-    print(f"wrote {n} captions to {file}")
+    if str(file) != "-":
+        print(f"wrote {n} captions to {file}")
 
 
 @captions_app.command("stats")
@@ -319,10 +311,7 @@ def import_(file: Annotated[Path, typer.Argument(help="a Batch API or `vllm run-
     path = _store_path(config, cache_dir, store)
     cap = None
     if captioner:
-        options = parse_key_values(option)
-        if prompt is not None:
-            options["prompt"] = resolve_prompt(prompt)
-        cap = CAPTIONERS.create(captioner, **options)
+        cap = CAPTIONERS.create(captioner, **parse_key_values(option) | ({} if prompt is None else {"prompt": resolve_prompt(prompt)}))
     with CaptionStore(path) as db:
         if cap:
             db.remember_prompt(cap.prompt_hash, cap.prompt)
