@@ -246,7 +246,8 @@ class OpenAICaptioner(Captioner):
         while True:
             retry: _Retryable
             async with state.semaphore:
-                await self._wait_pause(state)
+                while (wait := state.pause_until - time.monotonic()) > 0:  # a shared pause (a rate limit)
+                    await asyncio.sleep(wait)
                 if state.rpm:
                     await state.rpm.acquire(1)
                 reservation = None
@@ -299,11 +300,6 @@ class OpenAICaptioner(Captioner):
         if retry_after is not None and retry_after >= 0:
             return retry_after + random.uniform(0, 0.1 * max(retry_after, 0.1))
         return min(self.config.backoff_max, self.config.backoff_base * 2 ** attempt) * random.uniform(0.5, 1.0)
-
-    @staticmethod
-    async def _wait_pause(state: _LoopState) -> None:
-        while (wait := state.pause_until - time.monotonic()) > 0:
-            await asyncio.sleep(wait)
 
     async def _attempt(self, state: _LoopState, job: CaptionJob, request: dict) -> CaptionOutcome:
         import openai

@@ -41,15 +41,13 @@ from ..errors import DataError, ImageLoadError
 from ..io import atomic_file, file_sha256, lone_surrogate
 from .base import CaptionJob, CaptionOutcome
 from .openai_api import OpenAICaptioner, image_data_url, status_reason
-from .runner import CaptionAbort, CaptionRunReport, Price, commit_outcomes, jobs_for, pending_jobs
+from .runner import CaptionAbort, CaptionRunReport, Price, Progress, commit_outcomes, jobs_for, pending_jobs
 from .store import OPEN_BATCH_STATES, CaptionStore
 
 ENDPOINT = "/v1/chat/completions"
 MAX_REQUESTS_PER_FILE = 50_000       # the Batch API's limits per input file
 MAX_BYTES_PER_FILE = 200_000_000
 TERMINAL = ("completed", "failed", "expired", "cancelled")
-
-Progress = Callable[[int], None]
 
 
 @dataclass

@@ -106,7 +106,7 @@ class ReferenceSet:
         missing = [name for name in REFERENCE_FILES if not (folder / name).is_file()]
         if missing:
             raise ModelLoadError(f"{folder}: not a caption reference set (missing {', '.join(missing)}); "
-                                 "rebuild it with `cgrs train` or cgrs.captioners.retrieval.build_reference_from_data")
+                                 "rebuild it with `cgrs train` (or cgrs.captioners.retrieval.build_reference)")
         try:
             meta = json.loads((folder / "reference.json").read_text(encoding="utf-8"))
             captions_doc = json.loads((folder / "captions.json").read_text(encoding="utf-8"))
@@ -174,17 +174,6 @@ def build_reference(split, encoder, folder: Path | None, source: str, sentence_e
     if folder is not None:
         ref.save(folder)
     return ref.meta
-
-
-def build_reference_from_data(data: str | Path, split: str, encoder, folder: Path, cache_dir: str | Path,
-                              settings: RetrievalSettings | None = None) -> dict:
-    """Rebuild a reference set from a captions JSONL split (backbone features through the on-disk cache)."""
-    from ..encoders.lite_features import FeatureCache, load_split
-
-    cfg = encoder.config
-    train = load_split(Path(data), split, FeatureCache(cache_dir), list(cfg.views), None, device=encoder.device,
-                       image_size=cfg.image_size, image_parts=cfg.image_parts)
-    return build_reference(train, encoder, folder, source=f"{Path(data).name}:{split}", settings=settings)
 
 
 def exclusion_digest(keys) -> str:
@@ -283,7 +272,7 @@ class RetrievalCaptioner(Captioner):
         if not self.can_use(encoder):
             raise ModelLoadError(f"{self.reference.folder}: reference set was built with encoder "
                                  f"{self.reference.meta.get('encoder')!r}, not {encoder.id!r}; rebuild it "
-                                 "(cgrs.captioners.retrieval.build_reference_from_data or `cgrs train`)")
+                                 "(`cgrs train`, or cgrs.captioners.retrieval.build_reference)")
         self.encoder = encoder
         self.prompt = PAPER_PROMPT  # unused: kept so store keys look the same for every captioner
         self._rows_of_key: dict[str, set[int]] = {}   # a key may hold several rows (identical images)

@@ -4,7 +4,6 @@ captioned once whatever the number of queries, and every outcome is committed as
 from __future__ import annotations
 
 import asyncio
-import json
 import re
 import time
 from collections import Counter
@@ -12,10 +11,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Iterable, Sequence
 
-import tomllib
-
 from ..data.dataset import GalleryImage
 from ..errors import CgrsError, DataError
+from ..io import load_json, load_toml
 from .base import Captioner, CaptionJob, CaptionOutcome
 from .store import CaptionStore
 
@@ -205,20 +203,11 @@ def load_price_table(source: str | Path | dict) -> dict[str, Price]:
     """A price table from a JSON or TOML file (or a dict): ``{"gpt-4o": {"input": 2.5, "output": 10}}``,
     dollars per million tokens; optional ``batch_input`` / ``batch_output`` (default: half).
     Prices change: the table is the user's, not built in."""
-    where = "price table"
+    where = "price table" if isinstance(source, dict) else f"price table {source}"
     if isinstance(source, dict):
         data = source
     else:
-        path = Path(source)
-        where = f"price table {path}"
-        try:
-            text = path.read_text(encoding="utf-8")
-        except FileNotFoundError as exc:
-            raise DataError(f"price table not found: {path}") from exc
-        try:
-            data = tomllib.loads(text) if path.suffix == ".toml" else json.loads(text)
-        except (ValueError, tomllib.TOMLDecodeError) as exc:
-            raise DataError(f"{where}: cannot parse: {exc}") from exc
+        data = (load_toml if Path(source).suffix == ".toml" else load_json)(source, "price table")
     if not isinstance(data, dict):
         raise DataError(f"{where}: expected a mapping of model -> {{input, output}}")
     table: dict[str, Price] = {}

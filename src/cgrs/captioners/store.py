@@ -194,15 +194,12 @@ class CaptionStore:
             except sqlite3.Error as exc:  # programming errors (None) go on as they are
                 raise (_store_error(self.path, exc) or exc) from None
 
-    def _writable(self) -> None:
-        if self.read_only:
-            raise CaptionStoreError(f"caption store {self.path} is read-only (opened for reading only); captioning "
-                                    f"needs a writable copy: pass another --cache-dir, or make {self.path.parent} writable")
-
     @contextlib.contextmanager
     def _transaction(self) -> Iterator[sqlite3.Connection]:
         """One atomic write (BEGIN IMMEDIATE ... COMMIT): all of it lands, or none of it (a kill included)."""
-        self._writable()
+        if self.read_only:
+            raise CaptionStoreError(f"caption store {self.path} is read-only (opened for reading only); captioning "
+                                    f"needs a writable copy: pass another --cache-dir, or make {self.path.parent} writable")
         with self._locked():
             self._db.execute("BEGIN IMMEDIATE")
             try:
