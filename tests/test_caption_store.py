@@ -68,6 +68,22 @@ def test_first_write_wins_and_keys_separate_prompt_and_captioner(tmp_path):
     assert n == 2 and '"prompt": "p"' in (tmp_path / "export.jsonl").read_text()
 
 
+def test_lookups_over_more_keys_than_sqlite_takes_at_once(tmp_path):
+    """get_many, missing and the batch lookups ask in chunks: 1,200 keys (SQLite takes 999 variables)."""
+    keys = [f"k{i:04d}" for i in range(1200)]
+    with CaptionStore(tmp_path / "c.sqlite") as store:
+        written, _ = store.put_many("cap", "ph", [(CaptionOutcome(k, text=f"caption {k}"), k) for k in keys[::2]])
+        assert written == 600 and len(store.get_many(keys + keys[:10], "cap", "ph")) == 600
+        assert store.missing(keys, "cap", "ph") == keys[1::2]
+        store.record_batch_file({"file_key": "f-0", "sha256": "s", "captioner_id": "cap", "prompt_hash": "ph", "state": "planned",
+                                 "n_requests": len(keys), "n_bytes": 1}, [(k, k, None) for k in keys])
+        assert store.covered_keys("cap", "ph") == set(keys) and store.covered_keys("cap", "ph", ["done"]) == set()
+        found = store.requests_by_custom_id(keys)
+        assert len(found) == 1200 and found[keys[-1]] == [{"image_key": keys[-1], "image_id": None, "captioner_id": "cap",
+                                                          "prompt_hash": "ph", "file_key": "f-0", "state": "planned"}]
+        assert [row["file_key"] for row in store.batch_files("cap", "ph", states=["planned"])] == ["f-0"]
+
+
 def test_batch_exception_is_recorded_per_image(tmp_path, demo_dir):
     class Broken(Flaky):
         id = "broken"
