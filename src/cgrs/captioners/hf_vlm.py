@@ -28,7 +28,7 @@ from ..data.images import load_image
 from ..errors import DataError, ImageLoadError, ModelLoadError
 from ..fingerprint import hub_revision, weights_fingerprint
 from ..registry import Options
-from .base import CAPTIONERS, Captioner, CaptionJob, CaptionOutcome
+from .base import CAPTIONERS, Captioner, CaptionJob, CaptionOutcome, downscale, id_value
 from .prompts import PAPER_MAX_TOKENS, PAPER_PROMPT
 from .runner import CaptionAbort
 
@@ -63,14 +63,6 @@ class TransformersOptions(Options):
     attn_implementation: str | None = None
 
 
-def _fmt(value: Any) -> str:
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, float) and value.is_integer():
-        return str(int(value))
-    return str(value)
-
-
 def _model_type(model: str, revision: str | None, trust_remote_code: bool) -> tuple[str, str | None]:
     """(model_type, hub commit or None) from the model's config, without loading weights."""
     folder = Path(model).expanduser()
@@ -99,24 +91,18 @@ class TransformersCaptioner(Captioner):
     is_async = False
 
     def __init__(self, config: TransformersOptions) -> None:
-        prompt = config.prompt
         self.config = config
         self.batch_size = config.batch_size
         self.model_type, self._commit = _model_type(config.model, config.revision, config.trust_remote_code)
         self.classic = self.model_type in CLASSIC_MODEL_TYPES
-        if self.classic:
-            if prompt and prompt != PAPER_PROMPT and config.prefix is None:
-                self.prompt = prompt
-            else:
-                if prompt and prompt != PAPER_PROMPT:
-                    log.warning("%s takes no instruction; using prefix=%r, not the prompt", self.model_type, config.prefix)
-                self.prompt = config.prefix or ""
-        else:
-            self.prompt = prompt or PAPER_PROMPT
+        self.prompt = config.prompt or PAPER_PROMPT
+        if self.classic:  # no instruction: the prompt (unless the paper's) is the text the caption continues
+            own = bool(config.prompt) and config.prompt != PAPER_PROMPT
+            if own and config.prefix is not None:
+                log.warning("%s takes no instruction; using prefix=%r, not the prompt", self.model_type, config.prefix)
+            self.prompt = config.prompt if own and config.prefix is None else config.prefix or ""
         self.id = self._make_id()
-        self._model = None
-        self._processor = None
-        self._device = None
+        self._model = self._processor = self._device = None
 
     # -- identity -------------------------------------------------------------------------------
     def _make_id(self) -> str:
@@ -126,15 +112,15 @@ class TransformersCaptioner(Captioner):
             name = f"{folder.resolve().name}#{weights_fingerprint(folder, length=10)}"
         else:  # the commit the hub resolved the revision to: new weights under the same name get a new id
             name = f"{c.model}@{self._commit or weights_fingerprint(c.model, c.revision)}"
-        parts = [f"max_new_tokens={c.max_new_tokens}", f"do_sample={_fmt(c.do_sample)}"]
+        parts = [f"max_new_tokens={c.max_new_tokens}", f"do_sample={id_value(c.do_sample)}"]
         if c.do_sample:
-            parts += [f"temperature={_fmt(c.temperature)}", f"top_p={_fmt(c.top_p)}", f"seed={c.seed}"]
+            parts += [f"temperature={id_value(c.temperature)}", f"top_p={id_value(c.top_p)}", f"seed={c.seed}"]
             if c.top_k is not None:
                 parts.append(f"top_k={c.top_k}")
         if c.num_beams != 1:
             parts.append(f"num_beams={c.num_beams}")
         if c.repetition_penalty != 1.0:
-            parts.append(f"repetition_penalty={_fmt(c.repetition_penalty)}")
+            parts.append(f"repetition_penalty={id_value(c.repetition_penalty)}")
         if c.longest_side:
             parts.append(f"longest_side={c.longest_side}")
         if c.chat_template:
@@ -195,8 +181,7 @@ class TransformersCaptioner(Captioner):
         kwargs = dict(common, **{dtype_key: dtype})
         if c.attn_implementation:
             kwargs["attn_implementation"] = c.attn_implementation
-        model = None
-        errors = []
+        model, errors = None, []
         for class_name in ("AutoModelForImageTextToText", "AutoModelForVision2Seq", "AutoModelForCausalLM"):
             auto = getattr(transformers, class_name, None)
             if auto is None:
@@ -231,17 +216,6 @@ class TransformersCaptioner(Captioner):
                 kwargs["top_k"] = c.top_k
         return kwargs
 
-    def _open(self, job: CaptionJob):
-        image = load_image(job.path)
-        side = self.config.longest_side
-        if side and max(image.size) > side:
-            from PIL import Image
-
-            scale = side / max(image.size)
-            image = image.resize((max(1, round(image.width * scale)), max(1, round(image.height * scale))),
-                                 Image.Resampling.LANCZOS)
-        return image
-
     def _inputs(self, images: list) -> Any:
         processor = self._processor
         if self.classic:
@@ -263,7 +237,7 @@ class TransformersCaptioner(Captioner):
         images, ready = [], []
         for job in jobs:
             try:
-                images.append(self._open(job))
+                images.append(downscale(load_image(job.path), self.config.longest_side))
                 ready.append(job)
             except ImageLoadError as exc:
                 outcomes[job.key] = CaptionOutcome(job.key, error=str(exc))
@@ -295,8 +269,7 @@ class TransformersCaptioner(Captioner):
         return [outcomes[job.key] for job in jobs]
 
     def close(self) -> None:
-        self._model = None
-        self._processor = None
+        self._model = self._processor = None
 
 
 @CAPTIONERS.register("transformers", "local VLM via transformers (Qwen2-VL, SmolVLM, LLaVA, BLIP, GIT): transformers:<hub id or folder>",

@@ -4,7 +4,6 @@ captioned once whatever the number of queries, and every outcome is committed as
 from __future__ import annotations
 
 import asyncio
-import json
 import re
 import time
 from collections import Counter
@@ -12,10 +11,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Iterable, Sequence
 
-import tomllib
-
 from ..data.dataset import GalleryImage
 from ..errors import CgrsError, DataError
+from ..io import load_json, load_toml
 from .base import Captioner, CaptionJob, CaptionOutcome
 from .store import CaptionStore
 
@@ -56,6 +54,24 @@ def pending_jobs(captioner: Captioner, jobs: Sequence[CaptionJob], store: Captio
     return [j for j in jobs if j.key in missing]
 
 
+def commit_outcomes(store: CaptionStore, captioner_id: str, prompt_hash: str,
+                    outcomes: list[tuple[CaptionOutcome, str | None]], report, **ledger) -> list:
+    """Commit ``(outcome, image id)`` pairs (``CaptionStore.put_many``) and add the new captions, the
+    failures (their reasons as stored), and the tokens to ``report``; with ``ledger`` (``kind``,
+    ``started_at``, ...) also write their run-ledger row. Returns the failures recorded."""
+    written, failed = store.put_many(captioner_id, prompt_hash, outcomes)
+    tokens = {name: sum(getattr(o, name) or 0 for o, _ in outcomes) for name in ("prompt_tokens", "completion_tokens")}
+    if ledger:
+        store.record_run(captioner_id=captioner_id, prompt_hash=prompt_hash, requested=len(outcomes), captioned=written,
+                         failed=len(failed), **tokens, **ledger)
+    report.captioned += written
+    report.failed += len(failed)
+    report.failures += [(image_id or o.key, o.error or "") for o, image_id in failed]
+    report.prompt_tokens += tokens["prompt_tokens"]
+    report.completion_tokens += tokens["completion_tokens"]
+    return failed
+
+
 _ATTEMPTS = re.compile(r"\s*\((gave up after \d+ attempts|not retried)\)\s*$")
 
 
@@ -92,15 +108,8 @@ def run_captioner(captioner: Captioner, images: Iterable[GalleryImage], store: C
 
     def commit(outcome: CaptionOutcome) -> None:
         job = by_key.get(outcome.key)
-        image_id = job.image_id if job else None
-        written, failed = store.put_many(captioner.id, captioner.prompt_hash, [(outcome, image_id)])
-        report.captioned += written
-        for failure, stored_id in failed:  # the reason as stored (redacted; a caption that is not text)
-            outcome = failure
-            report.failed += 1
-            report.failures.append((stored_id or outcome.key, outcome.error))
-        report.prompt_tokens += outcome.prompt_tokens or 0
-        report.completion_tokens += outcome.completion_tokens or 0
+        failed = commit_outcomes(store, captioner.id, captioner.prompt_hash, [(outcome, job and job.image_id)], report)
+        outcome = failed[0][0] if failed else outcome  # the reason as stored (redacted; a caption that is not text)
         if progress:
             progress(1)
         kind = None if outcome.ok else failure_kind(outcome.error or "")
@@ -144,16 +153,10 @@ def _ledger(store: CaptionStore, captioner: Captioner, report: CaptionRunReport,
 
 
 async def _run_async(captioner: Captioner, jobs: list[CaptionJob], commit: Callable[[CaptionOutcome], None]) -> None:
-    queue: asyncio.Queue[CaptionJob] = asyncio.Queue()
-    for job in jobs:
-        queue.put_nowait(job)
+    pending = iter(jobs)  # shared by the workers: each takes the next job when it is free
 
     async def worker() -> None:
-        while True:
-            try:
-                job = queue.get_nowait()
-            except asyncio.QueueEmpty:
-                return
+        for job in pending:
             try:
                 outcome = await captioner.acaption(job)
             except CaptionAbort:
@@ -200,20 +203,11 @@ def load_price_table(source: str | Path | dict) -> dict[str, Price]:
     """A price table from a JSON or TOML file (or a dict): ``{"gpt-4o": {"input": 2.5, "output": 10}}``,
     dollars per million tokens; optional ``batch_input`` / ``batch_output`` (default: half).
     Prices change: the table is the user's, not built in."""
-    where = "price table"
+    where = "price table" if isinstance(source, dict) else f"price table {source}"
     if isinstance(source, dict):
         data = source
     else:
-        path = Path(source)
-        where = f"price table {path}"
-        try:
-            text = path.read_text(encoding="utf-8")
-        except FileNotFoundError as exc:
-            raise DataError(f"price table not found: {path}") from exc
-        try:
-            data = tomllib.loads(text) if path.suffix == ".toml" else json.loads(text)
-        except (ValueError, tomllib.TOMLDecodeError) as exc:
-            raise DataError(f"{where}: cannot parse: {exc}") from exc
+        data = (load_toml if Path(source).suffix == ".toml" else load_json)(source, "price table")
     if not isinstance(data, dict):
         raise DataError(f"{where}: expected a mapping of model -> {{input, output}}")
     table: dict[str, Price] = {}
@@ -270,9 +264,7 @@ def plan_captioning(captioner: Captioner, images: Iterable[GalleryImage], store:
     plan = CaptionPlan(captioner.id, captioner.prompt_hash, len(jobs), len(jobs) - len(todo), len(todo), len(failed))
     estimate = captioner.estimate_tokens()
     if estimate is not None:
-        prompt_tokens, completion_tokens = estimate
-        plan.est_prompt_tokens = prompt_tokens * len(todo)
-        plan.est_completion_tokens = completion_tokens * len(todo)
+        plan.est_prompt_tokens, plan.est_completion_tokens = (tokens * len(todo) for tokens in estimate)
         if price is not None:
             plan.est_cost = price.cost(plan.est_prompt_tokens, plan.est_completion_tokens)
     return plan
