@@ -314,7 +314,7 @@ class RayExecutor(Executor):
     def caption(self, config: PipelineConfig, captioner, store, images: Sequence[GalleryImage],
                 progress: Progress | None = None) -> CaptionRunReport:
         from ..captioners.base import CaptionOutcome
-        from ..captioners.runner import CaptionRunReport, jobs_for, pending_jobs
+        from ..captioners.runner import CaptionRunReport, commit_outcomes, jobs_for, pending_jobs
 
         jobs = jobs_for(images)
         todo = pending_jobs(captioner, jobs, store)
@@ -340,13 +340,7 @@ class RayExecutor(Executor):
                 outcome = CaptionOutcome(key, text=str(text) if ok else None, error=None if ok else str(error) or "unknown error",
                                          prompt_tokens=None if pt < 0 else int(pt),
                                          completion_tokens=None if ct < 0 else int(ct))
-                written, failed = store.put_many(captioner.id, captioner.prompt_hash, [(outcome, image_id.get(key))])
-                report.captioned += written
-                for failure, stored_id in failed:   # the reason as stored (redacted; a caption that is not text)
-                    report.failed += 1
-                    report.failures.append((stored_id or key, failure.error or "unknown error"))
-                report.prompt_tokens += outcome.prompt_tokens or 0
-                report.completion_tokens += outcome.completion_tokens or 0
+                commit_outcomes(store, captioner.id, captioner.prompt_hash, [(outcome, image_id.get(key))], report)
                 if progress:
                     progress(1)
         return report
