@@ -84,21 +84,17 @@ def test_retrieval_captioner_reuses_the_stored_gallery_embeddings(small, tmp_pat
     captioner.encoder.encode_images = lambda batch: calls.append(len(batch)) or encode(batch)
     reused = captioner.caption_batch(jobs_for(images))
     assert calls == [] and all(o.ok for o in reused)
-    captioner.use_embedding_lookup(lambda encoder_id, keys: {})            # nothing stored: encode the pixels
+    assert captioner.embeddings is pipeline.embedding_store          # the pipeline's own store, not a copy
+    captioner.embeddings = None                                        # nothing stored: encode the pixels
     from_pixels = captioner.caption_batch(jobs_for(images))
     assert calls == [len(images)]
     assert [o.text for o in reused] == [o.text for o in from_pixels]
     # a stored image and a new one in the same batch: only the new one is encoded
-    captioner.use_embedding_lookup(pipeline.stored_embeddings)
+    captioner.embeddings = pipeline.embedding_store
     extra = small.images[6:7]
     mixed = captioner.caption_batch(jobs_for(list(images[:2]) + list(extra)))
     assert calls == [len(images), 1] and [o.text for o in mixed[:2]] == [o.text for o in from_pixels[:2]]
     pipeline.close()
-    # a later pipeline on the same cache finds them before (and without) loading its own encoder
-    later = Pipeline(PipelineConfig(cache_dir=tmp_path))
-    found = later.stored_embeddings(captioner.encoder.id, [image.key for image in images])
-    assert set(found) == {image.key for image in images} and "encoder" not in later.__dict__
-    assert later.stored_embeddings("lite:never-used@0", [images[0].key]) == {}
 
 
 def test_search_scores_ranks_and_captions(pipe, small):

@@ -24,7 +24,6 @@ from .registry import Registry
 
 if TYPE_CHECKING:  # the pipeline package imports this module
     from .captioners import Captioner, CaptionStore
-    from .captioners.base import EmbeddingLookup
     from .encoders import DualEncoder, Rescorer
     from .index import EmbeddingStore, VectorIndex
     from .pipeline.config import PipelineConfig
@@ -118,8 +117,7 @@ def shares_stage1_encoder(cfg: PipelineConfig) -> bool:
     return wanted is not None and ENCODERS.split(cfg.encoder)[0] == wanted
 
 
-def build_captioner(cfg: PipelineConfig, embedding_lookup: EmbeddingLookup | None = None,
-                    stage1_encoder: Callable[[], DualEncoder] | None = None) -> Captioner:
+def build_captioner(cfg: PipelineConfig, stage1_encoder: Callable[[], DualEncoder] | None = None) -> Captioner:
     """The captioner (``captioner``, ``captioner_options``, the resolved ``prompt``).
 
     A captioner that embeds images itself (``retrieval``) over a stage 1 of the same backend (``lite``) is
@@ -130,8 +128,6 @@ def build_captioner(cfg: PipelineConfig, embedding_lookup: EmbeddingLookup | Non
 
     Args:
         cfg: the pipeline configuration.
-        embedding_lookup: the stored image embeddings a captioner working from a dual encoder's
-            embeddings may reuse (``Captioner.use_embedding_lookup``); None in a worker.
         stage1_encoder: returns the stage-1 encoder already built (or to build) in this process (the
             pipeline's); called only when the captioner is offered it. None (a worker): built here from
             ``cfg`` (``build_encoder``), so a worker's captioner has the driver's encoder settings.
@@ -141,10 +137,7 @@ def build_captioner(cfg: PipelineConfig, embedding_lookup: EmbeddingLookup | Non
     objects = None
     if shares_stage1_encoder(cfg):
         objects = {"stage1_encoder": stage1_encoder() if stage1_encoder is not None else build_encoder(cfg)}
-    captioner = _build(cfg, "captioner", objects)
-    if embedding_lookup is not None:
-        captioner.use_embedding_lookup(embedding_lookup)
-    return captioner
+    return _build(cfg, "captioner", objects)
 
 
 def build_text_encoder(cfg: PipelineConfig) -> SentenceEncoder:

@@ -8,12 +8,9 @@ many requests in flight). Either way each caption is committed to the store as s
 from __future__ import annotations
 
 from abc import ABC
-from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
-
-import numpy as np
 
 from ..registry import Registry
 from .prompts import prompt_hash
@@ -44,10 +41,6 @@ class CaptionOutcome:
         return self.text is not None and self.error is None
 
 
-# (encoder id, content hashes) -> the stored embeddings among them, by content hash
-EmbeddingLookup = Callable[[str, Sequence[str]], dict[str, np.ndarray]]
-
-
 class Captioner(ABC):
     """``id`` names the model and every generation setting (never the API key); with the prompt
     hash it keys the caption store, so a changed setting never reuses a stale caption."""
@@ -69,10 +62,6 @@ class Captioner(ABC):
     async def acaption(self, job: CaptionJob) -> CaptionOutcome:
         """Caption one image (remote APIs); the runner awaits up to ``concurrency`` of these at once."""
         raise NotImplementedError(f"{type(self).__name__} is not an async captioner")
-
-    def use_embedding_lookup(self, lookup: EmbeddingLookup) -> None:
-        """Offered by the pipeline: image embeddings it already stored. A captioner that works from a
-        dual encoder's embeddings (``retrieval``) reuses them instead of encoding the images again."""
 
     def estimate_tokens(self, image_size: tuple[int, int] | None = None) -> tuple[int, int] | None:
         """Upper-bound (prompt, completion) tokens of one request, for cost plans; None where tokens

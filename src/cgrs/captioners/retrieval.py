@@ -40,7 +40,7 @@ from ..data.images import load_image
 from ..encoders.base import l2_normalize
 from ..errors import CgrsError, ModelLoadError
 from ..registry import Options
-from .base import CAPTIONERS, Captioner, CaptionJob, CaptionOutcome, EmbeddingLookup
+from .base import CAPTIONERS, Captioner, CaptionJob, CaptionOutcome
 from .prompts import PAPER_PROMPT
 
 DEFAULT_REFERENCE_DIR = Path(__file__).resolve().parent.parent / "assets" / "reference"
@@ -283,17 +283,13 @@ class RetrievalCaptioner(Captioner):
         self._excluded_rows = {i for k in self.exclude for i in self._rows_of_key.get(k, ())}
         if self.exclude:
             self.id += f"-excl{len(self.exclude)}-{exclusion_digest(self.exclude)}"
-        self._lookup: EmbeddingLookup | None = None
+        self.embeddings = None   # an EmbeddingStore of this captioner's encoder (set by the pipeline): images in it are not encoded again
 
     def can_use(self, encoder, device: str | None = None) -> bool:
         """Whether ``encoder`` embeds in this reference set's space (its weights hash is the one the set
         was built with; the precision may differ) on ``device`` (None: any device)."""
         same_weights = _weights_hash(getattr(encoder, "id", "")) == _weights_hash(self.reference.meta.get("encoder", ""))
         return same_weights and (device is None or str(getattr(encoder, "device", "")) == str(device))
-
-    def use_embedding_lookup(self, lookup: EmbeddingLookup) -> None:
-        """Images the pipeline already embedded with this captioner's encoder are not encoded again."""
-        self._lookup = lookup
 
     def caption_embeddings(self, embeddings: np.ndarray, keys: Sequence[str]) -> list[str]:
         """Captions for images given their lite embeddings and content hashes."""
@@ -303,8 +299,8 @@ class RetrievalCaptioner(Captioner):
 
     def caption_batch(self, jobs: list[CaptionJob]) -> list[CaptionOutcome]:
         outcomes: dict[int, CaptionOutcome] = {}
-        stored = self._lookup(self.encoder.id, [job.key for job in jobs]) if self._lookup else {}
-        vectors = {j: stored[job.key] for j, job in enumerate(jobs) if job.key in stored}
+        stored = [j for j, job in enumerate(jobs) if self.embeddings is not None and job.key in self.embeddings]
+        vectors = dict(zip(stored, self.embeddings.get([jobs[j].key for j in stored]))) if stored else {}
         images, decoded = [], []
         for j, job in enumerate(jobs):
             if j in vectors:

@@ -113,7 +113,6 @@ class Pipeline:
         validate_config(self.config)  # every backend and option checked before any model loads or image is read
         validate_executor(self.config)
         self._caption_vectors: dict[str, np.ndarray] = {}
-        self._other_stores: dict[str, EmbeddingStore] = {}
         if share is not None:  # a variant of ``share`` (another captioner setting): its models and stores
             for name in ("encoder", "rescorer", "text_encoder", "caption_store", "embedding_store"):
                 self.__dict__[name] = getattr(share, name)
@@ -133,28 +132,14 @@ class Pipeline:
 
     @cached_property
     def captioner(self) -> Captioner:
-        # a captioner that embeds images (``retrieval`` over ``lite``) runs this pipeline's encoder: the
-        # same id as the stored gallery embeddings it looks up, and no second model load
-        return build_captioner(self.config, embedding_lookup=self.stored_embeddings,
-                               stage1_encoder=lambda: self.encoder)
-
-    def stored_embeddings(self, encoder_id: str, keys: Sequence[str]) -> dict[str, np.ndarray]:
-        """The embeddings by ``encoder_id`` already in this pipeline's store, by content hash (none when
-        that encoder never embedded here): what a captioner working from embeddings may reuse."""
-        if not (Path(self.config.embedding_dir) / encoder_slug(encoder_id)).is_dir():
-            return {}
-        if encoder_id == self._encoder_id():
-            store = self.embedding_store
-        else:
-            if encoder_id not in self._other_stores:
-                self._other_stores[encoder_id] = EmbeddingStore(self.config.embedding_dir, encoder_id)
-            store = self._other_stores[encoder_id]
-        found = [key for key in dict.fromkeys(keys) if key in store]
-        return dict(zip(found, store.get(found))) if found else {}
-
-    def _encoder_id(self) -> str | None:
-        """The stage-1 encoder's id if it is loaded (never loads it)."""
-        return self.__dict__["encoder"].id if "encoder" in self.__dict__ else None
+        # a captioner that embeds images (``retrieval`` over ``lite``) runs this pipeline's encoder (no second
+        # model load) and reads the embeddings this cache stored for it instead of encoding the images again
+        captioner = build_captioner(self.config, stage1_encoder=lambda: self.encoder)
+        encoder_id = getattr(getattr(captioner, "encoder", None), "id", None)
+        if encoder_id is not None and (self.config.embedding_dir / encoder_slug(encoder_id)).is_dir():
+            stage1 = "encoder" in self.__dict__ and self.encoder.id == encoder_id
+            captioner.embeddings = self.embedding_store if stage1 else EmbeddingStore(self.config.embedding_dir, encoder_id)
+        return captioner
 
     @cached_property
     def caption_store(self) -> CaptionStore:
