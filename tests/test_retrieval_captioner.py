@@ -188,7 +188,7 @@ def test_pipeline_captioner_shares_the_forced_precision_stage1_encoder(small_gal
         captioner = pipeline.captioner
         assert captioner.encoder.id == stage1_id and captioner.encoder is pipeline.encoder   # no second model
         keys = [image.key for image in images]
-        assert set(pipeline.stored_embeddings(captioner.encoder.id, keys)) == set(keys)     # every lookup hits
+        assert captioner.embeddings is pipeline.embedding_store and all(k in captioner.embeddings for k in keys)
         report = pipeline.caption(images)
         assert report.captioned == len(images) and report.failed == 0
         assert sum(n for _, n in calls) == len(images)                  # captioning encoded nothing again
