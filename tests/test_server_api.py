@@ -126,7 +126,7 @@ def test_health_names_models_and_bounds(client, pipe_and_gallery):
     assert body["captioner"] == "server-test-classname"
     assert body["k"] == body["top_k"] == 20 and body["max_k"] == 24  # bounded by the gallery too
     assert body["alpha"] == 0.3 and body["normalization"] == pipe.fusion_settings().normalization
-    assert "not calibrated" in body["alpha_source"] and body["alpha_note"].startswith("alpha 0.3 (")
+    assert body["alpha_source"].startswith("the paper's default") and body["alpha_note"].startswith("alpha 0.3 (")
 
 
 def test_search_shape_and_agreement_with_the_pipeline(client, pipe_and_gallery):
@@ -350,7 +350,8 @@ def test_a_failure_answers_a_generic_500_logs_the_details_and_does_not_wedge(app
         r = c.get("/api/search", params={"q": query})
         assert r.status_code == 500 and r.json()["message"] == "the server could not answer this request; the server log says why"
         assert "PASS" not in r.text and "SECRETKEY" not in r.text and "127.0.0.1" not in r.text
-        assert "SECRETKEY" in caplog.text and error in caplog.text
+        assert error in caplog.text and "answered 401" in caplog.text  # the log says what failed, redacted
+        assert "SECRETKEY" not in caplog.text and "PASS" not in caplog.text
         monkeypatch.setattr(pipe, "encode_queries", real)
         r = c.get("/api/search", params={"q": query})
         assert r.status_code == 200 and len(r.json()["hits"]) == 20
@@ -457,7 +458,8 @@ def test_health_names_the_alpha_source_without_a_file_path(pipe_and_gallery, mon
     from cgrs.pipeline import FusionSettings
 
     pipe, gallery = pipe_and_gallery
-    calibrated = FusionSettings(1.0, "none", "calibrated: /usr/lib/python3/site-packages/cgrs/assets/calibration.json")
+    calibrated = FusionSettings(1.0, "none", "calibrated for caption transfer",
+                                "/usr/lib/python3/site-packages/cgrs/assets/calibration.json")
     monkeypatch.setattr(pipe, "fusion_settings", lambda alpha=None: calibrated if alpha is None else FusionSettings(alpha, "none", "argument"))
     monkeypatch.setattr(type(pipe.captioner), "id", "retrieval:test@ref-0123", raising=False)
     with _client_over(pipe, gallery, gallery.images) as c:

@@ -31,11 +31,7 @@ def submission_query_id(query_id: str) -> str:
     qid = query_id.strip()
     if qid.startswith("q_"):
         return "q" + (qid[2:].lstrip("0") or "0")
-    if qid.startswith("q") and qid[1:].isdigit():
-        return qid
-    if qid.isdigit():
-        return "q" + qid
-    return qid
+    return "q" + qid if qid.isdigit() else qid
 
 
 def strip_extension(image_id: str) -> str:
@@ -44,15 +40,22 @@ def strip_extension(image_id: str) -> str:
     return path.stem if path.suffix.lower() in _SUFFIXES else image_id
 
 
-def _items(rankings: Mapping[str, Sequence[str]] | Iterable[tuple[str, Sequence[str]]]) -> list[tuple[str, Sequence[str]]]:
-    return list(rankings.items()) if isinstance(rankings, Mapping) else list(rankings)
+def _submission_ids(query_ids: Iterable[str], where: str = "") -> list[str]:
+    """The submission id of each query id; DataError when two of them map to the same one."""
+    first: dict[str, str] = {}
+    for query_id in query_ids:
+        qid = submission_query_id(query_id)
+        if qid in first:
+            raise DataError(f"{where}queries {first[qid]!r} and {query_id!r} both map to submission id {qid!r}")
+        first[qid] = query_id
+    return list(first)
 
 
 def check_submission_inputs(query_ids: Sequence[str], gallery_names: Collection[str], top_k: int = TOP_K,
                             queries_file: str | Path = "queries file", gallery: str | Path = "gallery") -> None:
-    """Before any ranking: every query id maps to a distinct ``q<number>`` and every gallery name is a
-    Track 4 image id (``image_<hex>``, no extension), and the gallery holds ``top_k`` images; else one
-    DataError line naming the file or folder and the first offenders.
+    """Before any ranking: every query id maps to a distinct ``q<number>``, every gallery name is a
+    distinct Track 4 image id (``image_<hex>``, no extension), and the gallery holds ``top_k`` images; else
+    one DataError line naming the file or folder and the first offenders.
 
     Example:
         >>> check_submission_inputs(["q_00001"], [f"image_{n:04x}" for n in range(10)])
@@ -61,17 +64,14 @@ def check_submission_inputs(query_ids: Sequence[str], gallery_names: Collection[
     if bad_queries:
         raise DataError(f"{queries_file}: {len(bad_queries)} query id(s) are not q_<number>, q<number> or <number> "
                         f"(e.g. {', '.join(map(repr, bad_queries[:3]))}); the submission cannot name them")
-    first: dict[str, str] = {}
-    for query_id in query_ids:
-        qid = submission_query_id(query_id)
-        if qid in first:
-            raise DataError(f"{queries_file}: queries {first[qid]!r} and {query_id!r} both map to submission id {qid!r}")
-        first[qid] = query_id
+    _submission_ids(query_ids, f"{queries_file}: ")
     names = list(gallery_names)
     bad_images = [n for n in names if not _IMAGE.match(n)]
     if bad_images:
         raise DataError(f"{gallery}: {len(bad_images)} of {len(names)} image names are not Track 4 ids image_<hex> "
                         f"(e.g. {', '.join(map(repr, bad_images[:3]))}); a submission lists the track's own file names")
+    if len(set(names)) != len(names):
+        raise DataError(f"{gallery}: two images share a file name in different folders; the submission needs unique names")
     if len(names) < top_k:
         raise DataError(f"{gallery}: {len(names)} images, fewer than the {top_k} a submission line lists")
 
@@ -83,20 +83,10 @@ def submission_text(rankings: Mapping[str, Sequence[str]] | Iterable[tuple[str, 
     Query ids are mapped with ``submission_query_id``, image ids lose their extension; each query
     needs ``top_k`` distinct images.
     """
+    items = list(rankings.items() if isinstance(rankings, Mapping) else rankings)
     lines = []
-    seen: dict[str, str] = {}
-    for query_id, ranked in _items(rankings):
-        qid = submission_query_id(query_id)
-        if qid in seen:
-            raise DataError(f"queries {seen[qid]!r} and {query_id!r} both map to submission id {qid!r}")
-        seen[qid] = query_id
-        ids: list[str] = []
-        for image_id in ranked:
-            image_id = strip_extension(str(image_id))
-            if image_id not in ids:
-                ids.append(image_id)
-            if len(ids) == top_k:
-                break
+    for qid, (query_id, ranked) in zip(_submission_ids(query_id for query_id, _ in items), items):
+        ids = list(dict.fromkeys(strip_extension(str(image_id)) for image_id in ranked))[:top_k]
         if len(ids) < top_k:
             raise DataError(f"query {query_id!r}: {len(ids)} distinct ranked images, the submission needs {top_k}")
         lines.append(f"{qid} {' '.join(ids)}\n")
@@ -144,15 +134,13 @@ def validate_submission(path: str | Path, expected_queries: Sequence[str] | None
     """
     file = Path(path)
     try:
-        raw = file.read_bytes()
+        text = file.read_bytes().decode("utf-8")
     except FileNotFoundError as exc:
         raise DataError(f"submission file not found: {file}") from exc
     except IsADirectoryError as exc:
         raise DataError(f"{file}: is a folder; give the submission file, e.g. {file / FILE_NAME}") from exc
     except OSError as exc:
         raise DataError(f"cannot read the submission {file}: {exc.strerror or exc}") from exc
-    try:
-        text = raw.decode("utf-8")
     except UnicodeDecodeError as exc:
         raise DataError(f"{file}: not UTF-8 text ({exc})") from exc
     return validate_submission_text(text, file, expected_queries, gallery_ids, top_k, max_problems)
@@ -171,7 +159,7 @@ def validate_submission_text(text: str, file: str | Path = FILE_NAME, expected_q
     gallery = {strip_extension(g) for g in gallery_ids} if gallery_ids is not None else None
     queries: list[str] = []
     first_line: dict[str, int] = {}
-    for number, line in enumerate(text.split("\n")[:-1] if text.endswith("\n") else text.split("\n"), start=1):
+    for number, line in enumerate(text.removesuffix("\n").split("\n"), start=1):
         where = f"line {number}"
         if "\t" in line or "\r" in line:
             problems.append(f"{where}: fields must be separated by single spaces (found a tab or carriage return)")
@@ -247,26 +235,15 @@ def make_submission(rankings: Mapping[str, Sequence[str]] | Iterable[tuple[str, 
     return txt, zip_submission(txt, out / "submission.zip", expected_queries, gallery_ids, top_k)
 
 
-def rank_queries(pipe, data: Path, queries: Path, stage: str = "final", depth: int = TOP_K,
-                 bars=None) -> tuple[list[str], list[list[str]], list[str]]:
-    """(query ids, ranked gallery image names per query, gallery names) for a Track 4 folder."""
+def rank_queries(pipe, dataset, stage: str = "final", depth: int = TOP_K, bars=None) -> list[list[str]]:
+    """The gallery's file names ranked best first for each query of a Track 4 folder (``read_image_folder``;
+    ``check_submission_inputs`` first), at least ``depth`` per query."""
     if stage not in ("final", "coarse"):
         raise DataError(f"--stage must be final or coarse, got {stage!r}")
-    from .data import read_image_folder
-
-    dataset = read_image_folder(data, queries)
     names = [Path(image.image_id).name for image in dataset.images]
-    if len(set(names)) != len(names):
-        raise DataError(f"{data}: two images share a file name in different folders; the submission needs unique names")
-    if len(dataset.images) < depth:
-        raise DataError(f"{data}: {len(dataset.images)} images, fewer than the {depth} a submission line lists")
     progress = bars("embed gallery", pipe.pending_embeddings(dataset.images)) if bars else None
     gallery = pipe.build_index(dataset.images, progress)
     texts = [q.text for q in dataset.queries]
     k = max(pipe.config.top_k, depth)
-    if stage == "final":
-        rows = pipe.rank(gallery, texts, k).rows
-    else:
-        rows = pipe.candidates(gallery, texts, k, captions=False).rows
-    ranked = [[names[r] for r in row.tolist()] for row in rows]
-    return [q.query_id for q in dataset.queries], ranked, names
+    rows = (pipe.rank(gallery, texts, k) if stage == "final" else pipe.candidates(gallery, texts, k, captions=False)).rows
+    return [[names[r] for r in row.tolist()] for row in rows]

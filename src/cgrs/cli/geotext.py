@@ -29,13 +29,13 @@ def submit(flags: dict, data: Annotated[Path, typer.Option("--data", "-d", help=
     """Rank the gallery for every query and write the validated submission.txt and submission.zip."""
     check_output_dir(output, "--output")
     listed = read_image_folder(data, queries)  # names and query ids checked before any model loads
-    check_submission_inputs([q.query_id for q in listed.queries], [Path(i.image_id).name for i in listed.images],
-                            TOP_K, queries, data)
+    query_ids, names = [q.query_id for q in listed.queries], [Path(i.image_id).name for i in listed.images]
+    check_submission_inputs(query_ids, names, TOP_K, queries, data)
     pipe = open_pipeline(flags)
     if stage == "final" and pipe.config.top_k < TOP_K:
         raise DataError(f"--top-k {pipe.config.top_k}: the reranked list must hold the {TOP_K} images of a line")
     with progress_bars() as bars:
-        query_ids, ranked, names = rank_queries(pipe, data, queries, stage, TOP_K, bars)
+        ranked = rank_queries(pipe, listed, stage, TOP_K, bars)
     txt, archive = make_submission(list(zip(query_ids, ranked)), output, query_ids, names)
     pipe.close()
     out.print(f"wrote {txt} ({len(query_ids)} queries, stage {stage}, encoder {pipe.encoder.id}) and {archive}")

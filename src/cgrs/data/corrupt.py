@@ -62,6 +62,12 @@ class Corruption:
     name: str
     severity: int
 
+    def __post_init__(self) -> None:
+        if self.name not in CORRUPTIONS:
+            raise DataError(f"unknown corruption {self.name!r}; allowed: {', '.join(CORRUPTIONS)}")
+        if self.severity not in SEVERITIES:
+            raise DataError(f"corruption {self.name!r}: severity {self.severity!r} is not one of 1-5")
+
     @property
     def label(self) -> str:
         return f"{self.name}:{self.severity}"
@@ -195,12 +201,12 @@ def _jpeg_bytes(image: Image.Image, severity: int) -> bytes:
     return buffer.getvalue()
 
 
-_PIXEL: dict[str, Callable[[np.ndarray, int, np.random.Generator, float], np.ndarray]] = {
-    "gaussian_noise": _gaussian_noise, "defocus_blur": _defocus_blur, "motion_blur": _motion_blur,
-    "fog": _fog, "contrast": _contrast, "low_light": _low_light, "occlusion": _occlusion, "downscale": _downscale,
+# every corruption, in the order of ``all``; jpeg is no pixel function (the file written is the JPEG)
+_PIXEL: dict[str, Callable[[np.ndarray, int, np.random.Generator, float], np.ndarray] | None] = {
+    "gaussian_noise": _gaussian_noise, "defocus_blur": _defocus_blur, "motion_blur": _motion_blur, "jpeg": None,
+    "low_light": _low_light, "fog": _fog, "contrast": _contrast, "occlusion": _occlusion, "downscale": _downscale,
 }
-CORRUPTIONS: tuple[str, ...] = ("gaussian_noise", "defocus_blur", "motion_blur", "jpeg", "low_light", "fog",
-                                "contrast", "occlusion", "downscale")
+CORRUPTIONS: tuple[str, ...] = tuple(_PIXEL)
 
 
 def _to_uint8(x: np.ndarray) -> np.ndarray:
@@ -211,13 +217,6 @@ def corruption_rng(key: str, name: str, seed: int = 0) -> np.random.Generator:
     """The generator of one image's corruption: from its content key and the corruption name (not the severity)."""
     digest = hashlib.sha256(f"cgrs-corrupt:{seed}:{name}:{key}".encode()).digest()
     return np.random.default_rng(int.from_bytes(digest[:8], "little"))
-
-
-def _check(corruption: Corruption) -> None:
-    if corruption.name not in CORRUPTIONS:
-        raise DataError(f"unknown corruption {corruption.name!r}; allowed: {', '.join(CORRUPTIONS)}")
-    if corruption.severity not in SEVERITIES:
-        raise DataError(f"corruption {corruption.name!r}: severity {corruption.severity!r} is not one of 1-5")
 
 
 def corrupt_image(image: Image.Image, corruption: Corruption, key: str, seed: int = 0) -> Image.Image:
@@ -235,7 +234,6 @@ def corrupt_image(image: Image.Image, corruption: Corruption, key: str, seed: in
     Example:
         >>> corrupt_image(load_image(path), Corruption("fog", 3), key=content_hash(path))
     """
-    _check(corruption)
     image = image.convert("RGB")
     if corruption.name == "jpeg":
         with Image.open(io.BytesIO(_jpeg_bytes(image, corruption.severity))) as decoded:
@@ -246,16 +244,11 @@ def corrupt_image(image: Image.Image, corruption: Corruption, key: str, seed: in
     return Image.fromarray(_to_uint8(y))
 
 
-def corrupted_dir(out_dir: Path, corruption: Corruption, seed: int = 0) -> Path:
-    """Where the images of one corruption and severity are written under ``out_dir``."""
-    return Path(out_dir) / f"v{CORRUPTION_VERSION}-seed{seed}" / corruption.name / str(corruption.severity)
-
-
 def corrupt_dataset(dataset: Dataset, corruption: Corruption, out_dir: str | Path, seed: int = 0,
                     progress: Callable[[int], None] | None = None) -> Dataset:
     """The dataset with every gallery image corrupted: the files are written once, then reused.
 
-    Each corrupted image is written under ``corrupted_dir(out_dir, corruption, seed)`` as
+    Each corrupted image is written under ``out_dir/v<version>-seed<seed>/<name>/<severity>`` as
     ``<clean key>.png`` (``.jpg`` for ``jpeg``, the compressed file itself), atomically, so an
     interrupted run resumes. The gallery entries point at those files, so their content keys (and the
     embedding and caption store entries) are their own; image ids, queries and relevance are unchanged.
@@ -273,8 +266,7 @@ def corrupt_dataset(dataset: Dataset, corruption: Corruption, out_dir: str | Pat
     Example:
         >>> foggy = corrupt_dataset(open_dataset(folder, "val"), Corruption("fog", 3), ".cgrs-cache/corrupted")
     """
-    _check(corruption)
-    folder = corrupted_dir(Path(out_dir), corruption, seed)
+    folder = Path(out_dir) / f"v{CORRUPTION_VERSION}-seed{seed}" / corruption.name / str(corruption.severity)
     folder.mkdir(parents=True, exist_ok=True)
     suffix = ".jpg" if corruption.name == "jpeg" else ".png"
     images = []
@@ -283,13 +275,8 @@ def corrupt_dataset(dataset: Dataset, corruption: Corruption, out_dir: str | Pat
         path = folder / f"{key}{suffix}"
         if not path.is_file():
             clean = load_image(image.path)
-            if corruption.name == "jpeg":
-                data = _jpeg_bytes(clean, corruption.severity)
-            else:
-                buffer = io.BytesIO()
-                corrupt_image(clean, corruption, key, seed).save(buffer, format="PNG")
-                data = buffer.getvalue()
-            atomic_write(path, data)
+            atomic_write(path, _jpeg_bytes(clean, corruption.severity) if corruption.name == "jpeg"
+                         else lambda handle: corrupt_image(clean, corruption, key, seed).save(handle, format="PNG"))
         images.append(GalleryImage(image.image_id, path, image.platform))
         if progress:
             progress(1)
@@ -337,8 +324,5 @@ def parse_corruptions(spec: str, flag: str = "--corrupt") -> list[Corruption]:
             raise DataError(f"{flag}: unknown corruption {name!r}; allowed: {', '.join(CORRUPTIONS)} (or all), "
                             "each as NAME or NAME:SEVERITY with SEVERITY 1-5 or a range such as 2-4")
         levels = _severities(severity.strip(), item, flag) if colon else list(SEVERITIES)
-        for n in names:
-            for level in levels:
-                if Corruption(n, level) not in out:
-                    out.append(Corruption(n, level))
-    return out
+        out.extend(Corruption(n, level) for n in names for level in levels)
+    return list(dict.fromkeys(out))

@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from collections import Counter
+from dataclasses import dataclass, field, replace
 from functools import cached_property
 from pathlib import Path
 
@@ -45,11 +46,9 @@ class Dataset:
     root: Path | None = None
 
     def __post_init__(self) -> None:
-        ids = [image.image_id for image in self.images]
-        if len(set(ids)) != len(ids):
-            seen: set[str] = set()
-            repeated = next(i for i in ids if i in seen or seen.add(i))
-            raise DataError(f"dataset {self.name!r}: image id {repeated!r} appears more than once in the gallery")
+        repeated = [i for i, n in Counter(image.image_id for image in self.images).items() if n > 1]
+        if repeated:
+            raise DataError(f"dataset {self.name!r}: image id {repeated[0]!r} appears more than once in the gallery")
         for protocol, sets in self.relevance.items():
             if len(sets) != len(self.queries):
                 raise DataError(f"dataset {self.name!r}: protocol {protocol!r} has {len(sets)} relevance sets for {len(self.queries)} queries")
@@ -83,11 +82,5 @@ class Dataset:
                  if any(rel[i] & kept for rel in self.relevance.values())]
         if max_queries:
             picks = picks[:max_queries]
-        return Dataset(
-            name=self.name,
-            images=images,
-            queries=[self.queries[i] for i in picks],
-            relevance={p: [sets[i] & kept for i in picks] for p, sets in self.relevance.items()},
-            default_protocol=self.default_protocol,
-            root=self.root,
-        )
+        return replace(self, images=images, queries=[self.queries[i] for i in picks],
+                       relevance={p: [sets[i] & kept for i in picks] for p, sets in self.relevance.items()})

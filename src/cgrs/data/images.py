@@ -52,10 +52,7 @@ def max_image_pixels() -> int | None:
     raw = os.environ.get(MAX_PIXELS_ENV, "").strip()
     if not raw:
         return Image.MAX_IMAGE_PIXELS
-    try:
-        value = int(raw.replace("_", ""))
-    except ValueError:
-        raise ImageLoadError(f"{MAX_PIXELS_ENV}={raw!r}: expected a whole number of pixels (0: no limit)") from None
+    value = int(digits) if (digits := raw.replace("_", "")).isdecimal() else -1
     if value < 0:
         raise ImageLoadError(f"{MAX_PIXELS_ENV}={raw!r}: expected a whole number of pixels (0: no limit)")
     return value or None
@@ -77,11 +74,8 @@ def to_rgb8(image: Image.Image, name: str | Path = "image") -> Image.Image:
         (255, 255, 255)
     """
     mode = image.mode
-    if mode.startswith("I;16"):
-        values = np.asarray(image, dtype=np.float64)
-        grey = np.rint(values * (255.0 / 65535.0))
-    elif mode == "I":
-        values = np.asarray(image, dtype=np.int64)
+    if mode == "I" or mode.startswith("I;16"):
+        values = np.asarray(image, dtype=np.int64)   # I;16 always holds 0..65535
         if values.size and (values.min() < 0 or values.max() > 65535):
             raise ImageLoadError(f"cannot decode image {path_text(name)}: 32-bit integer values {values.min()}..{values.max()} "
                                  "are outside 0..65535; save it as 8- or 16-bit")

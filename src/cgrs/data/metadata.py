@@ -18,6 +18,7 @@ takes them from the gallery paths at query time, with the platform the reader kn
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -128,18 +129,15 @@ class MetadataStore:
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
         self._rows: dict[str, ImageMeta] = {}
-        try:
-            with open(self.path, "rb") as handle:
-                for raw in handle:
-                    try:
-                        row = json.loads(raw)
-                        key, taken = row.pop("key"), row.pop("taken_at", None)
-                        self._rows[key] = ImageMeta(**row, taken_at=taken and datetime.fromisoformat(taken)) \
-                            if row or taken else _NONE   # most images say nothing: one shared record
-                    except (ValueError, TypeError, KeyError, AttributeError):
-                        continue
-        except OSError:  # none yet, or unreadable: every image is read (again)
-            pass
+        with contextlib.suppress(OSError), open(self.path, "rb") as handle:  # none yet, or unreadable: all read again
+            for raw in handle:
+                try:
+                    row = json.loads(raw)
+                    key, taken = row.pop("key"), row.pop("taken_at", None)
+                    self._rows[key] = ImageMeta(**row, taken_at=taken and datetime.fromisoformat(taken)) \
+                        if row or taken else _NONE   # most images say nothing: one shared record
+                except (ValueError, TypeError, KeyError, AttributeError):
+                    continue
 
     def __len__(self) -> int:
         return len(self._rows)
@@ -165,9 +163,7 @@ class MetadataStore:
             lines = []
             for number, (key, path) in enumerate(todo.items(), start=1):
                 meta = self._rows[key] = read_meta(path)
-                row = {k: v for k, v in asdict(meta).items() if v is not None}
-                if meta.taken_at is not None:
-                    row["taken_at"] = meta.taken_at.isoformat()
+                row = {k: v.isoformat() if isinstance(v, datetime) else v for k, v in asdict(meta).items() if v is not None}
                 lines.append(json.dumps({"key": key, **row}) + "\n")
                 if fd is not None and (len(lines) >= 256 or number == len(todo)):
                     os.write(fd, "".join(lines).encode())
@@ -207,24 +203,17 @@ class GalleryMeta:
         codes = {name: i for i, name in enumerate(PLATFORMS)}
         platform = [codes.get(image.platform or meta.platform, -1) for image, meta in zip(images, rows)]
         names: dict[str, int] = {}
-        by_dir: dict[str, int] = {}
-        folder = []
-        for image in images:
-            parent = str(image.path).rpartition(os.sep)[0]
-            if parent not in by_dir:
-                by_dir[parent] = _folder_code(parent, root, names)
-            folder.append(by_dir[parent])
+        parents = [str(image.path).rpartition(os.sep)[0] for image in images]
+        code = {parent: _folder_code(parent, root, names) for parent in dict.fromkeys(parents)}  # each folder once
+        folder = [code[parent] for parent in parents]
         return cls(*(np.array([getattr(m, f) for m in rows], dtype=float) for f in ("lat", "lon", "alt")),
                    np.array(taken, dtype=float), tuple(names), np.array(folder, dtype=np.int32),
                    np.array(platform, dtype=np.int8))
 
 
 def _folder_code(parent: str, root: Path | None, names: dict[str, int]) -> int:
-    try:
-        relative = Path(parent).relative_to(root).as_posix() if root is not None else None
-    except ValueError:
+    inside = root is not None and Path(parent).is_relative_to(root)
+    relative = Path(parent).relative_to(root).as_posix() if inside else ".."
+    if ".." in relative.split("/"):
         return -1
-    if relative is None or ".." in relative.split("/"):
-        return -1
-    name = path_text("" if relative == "." else relative)
-    return names.setdefault(name, len(names))
+    return names.setdefault(path_text("" if relative == "." else relative), len(names))

@@ -2,17 +2,19 @@
 
 from __future__ import annotations
 
+import inspect
 import json
 import logging
 import re
 import string
 from collections import Counter, defaultdict
+from itertools import accumulate
 from pathlib import Path, PurePosixPath
 from typing import Any, Iterator, Sequence
 
 from ..errors import DataError
-from ..io import load_json, read_text
-from ..registry import Options, Registry
+from ..io import load_json, lone_surrogate, read_text
+from ..registry import Registry
 from .dataset import Dataset, GalleryImage, Query
 from .images import path_text
 
@@ -22,7 +24,6 @@ READERS: Registry[Dataset] = Registry("dataset reader")
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp", ".webp", ".gif")
 
 _SPACE = re.compile(r"\s+")
-_SURROGATE = re.compile("[\ud800-\udfff]")
 _PUNCT = str.maketrans({c: " " for c in string.punctuation})
 
 
@@ -40,9 +41,8 @@ def _require(record: dict[str, Any], name: str, kind: type | tuple[type, ...], w
         raise DataError(f"{where}: field {name!r} must be {expected}, got {type(value).__name__}")
     for text in value if isinstance(value, list) else [value]:
         # json.loads accepts "\ud800": a lone surrogate no later stage (tokenizer, store, server) can encode
-        if isinstance(text, str) and not text.isascii() and _SURROGATE.search(text):
-            raise DataError(f"{where}: field {name!r} holds a lone surrogate escape "
-                            f"({_SURROGATE.search(text).group()!r}), which is not text; fix the record")
+        if isinstance(text, str) and (reason := lone_surrogate(text)):
+            raise DataError(f"{where}: field {name!r} holds {reason}, which is not text; fix the record")
     return value
 
 
@@ -76,41 +76,16 @@ def iter_jsonl(path: Path) -> Iterator[tuple[int, dict[str, Any]]]:
             yield number, record
 
 
-def _check_file(path: Path, where: str, field: str) -> None:
-    if not path.is_file():
-        raise DataError(f"{where}: field {field!r}: image file not found: {path}")
+def _image_file(path: Path, where: str, check: bool) -> Path:
+    """``path``, after checking (with ``check``) that the record's field ``image`` names a file."""
+    if check and not path.is_file():
+        raise DataError(f"{where}: field 'image': image file not found: {path}")
+    return path
 
 
-class CaptionsReaderOptions(Options):
-    """Options of the ``captions-jsonl`` reader."""
-
-    path: Path
-    split: str | None = None
-    check_files: bool = True
-
-
-class GeoTextReaderOptions(Options):
-    """Options of the ``geotext`` reader."""
-
-    path: Path
-    image_root: Path | None = None
-    off_by_one: bool = False
-    check_files: bool = True
-
-
-class FolderReaderOptions(Options):
-    """Options of the ``folder`` reader."""
-
-    path: Path
-    queries: Path | None = None
-
-
-def _is_captions(path: Path) -> bool:
-    return (path.is_dir() and (path / "captions.jsonl").is_file()) or path.suffix == ".jsonl"
-
-
+# A reader's options are its keyword parameters (``open_dataset`` passes only those it takes).
 @READERS.register("captions-jsonl", "captions JSONL (UCM-Captions style): one image per line with its captions",
-                  options=CaptionsReaderOptions, argument=None, detect=_is_captions)
+                  argument=None, detect=lambda path: path.suffix == ".jsonl" or (path / "captions.jsonl").is_file())
 def read_captions_jsonl(path: str | Path, split: str | None = None, check_files: bool = True) -> Dataset:
     """Read a captions JSONL file (or the folder holding ``captions.jsonl``).
 
@@ -129,36 +104,25 @@ def read_captions_jsonl(path: str | Path, split: str | None = None, check_files:
         caps = _require(record, "captions", list, where)
         if not caps or not all(isinstance(c, str) and c.strip() for c in caps):
             raise DataError(f"{where}: field 'captions' must be a non-empty list of non-empty strings")
-        if split is not None:
-            record_split = _require(record, "split", str, where)
-            if record_split != split:
-                continue
+        if split is not None and _require(record, "split", str, where) != split:
+            continue
         image_id = Path(rel).stem
         if image_id in seen:
             raise DataError(f"{where}: field 'image': duplicate image id {image_id!r} (first on line {seen[image_id]})")
         seen[image_id] = number
-        image_path = root / rel
-        if check_files:
-            _check_file(image_path, where, "image")
-        images.append(GalleryImage(image_id, image_path))
+        images.append(GalleryImage(image_id, _image_file(root / rel, where, check_files)))
         captions.append([c.strip() for c in caps])
     if not images:
         raise DataError(f"{file}: no images" + (f" in split {split!r}" if split else ""))
 
+    queries = [Query(f"{image.image_id}#{j}", caption, image.image_id)
+               for image, caps in zip(images, captions) for j, caption in enumerate(caps)]
     by_sentence: dict[str, set[str]] = defaultdict(set)
-    for image, caps in zip(images, captions):
-        for caption in caps:
-            by_sentence[normalize_sentence(caption)].add(image.image_id)
-    queries: list[Query] = []
-    sentence_rel: list[frozenset[str]] = []
-    strict_rel: list[frozenset[str]] = []
-    for image, caps in zip(images, captions):
-        for j, caption in enumerate(caps):
-            queries.append(Query(f"{image.image_id}#{j}", caption, image.image_id))
-            sentence_rel.append(frozenset(by_sentence[normalize_sentence(caption)]))
-            strict_rel.append(frozenset([image.image_id]))
-    name = f"{root.name}:{split}" if split else root.name
-    return Dataset(name, images, queries, {"sentence": sentence_rel, "strict": strict_rel}, "strict", root)
+    for query in queries:
+        by_sentence[normalize_sentence(query.text)].add(query.source_image)
+    relevance = {"sentence": [frozenset(by_sentence[normalize_sentence(q.text)]) for q in queries],
+                 "strict": [frozenset([q.source_image]) for q in queries]}
+    return Dataset(f"{root.name}:{split}" if split else root.name, images, queries, relevance, "strict", root)
 
 
 def building_id(image_id: str) -> str:
@@ -195,22 +159,15 @@ def building_labels(image_ids: Sequence[str], off_by_one: bool = False) -> list[
     building; labels follow consecutive runs of the file, not the id). Opt-in, for comparing
     with the published leaderboard.
     """
+    buildings = [building_id(i) for i in image_ids]
     if not off_by_one:
-        return [building_id(i) for i in image_ids]
-    labels: list[str] = []
-    counter, current = 0, None
-    for image_id in image_ids:
-        building = building_id(image_id)
-        if current is None:
-            current = building
-        labels.append(f"run-{counter}")
-        if building != current:
-            current, counter = building, counter + 1
-    return labels
+        return buildings
+    changes = list(accumulate((a != b for a, b in zip(buildings, buildings[1:])), initial=0))  # [i]: up to image i
+    return [f"run-{changes[max(i - 1, 0)]}" for i in range(len(buildings))]   # image i: the count before its own
 
 
 @READERS.register("geotext", "GeoText-1652 test json (test_951_version.json): building-level relevance",
-                  options=GeoTextReaderOptions, argument=None, detect=lambda path: path.suffix == ".json")
+                  argument=None, detect=lambda path: path.suffix == ".json")
 def read_geotext_json(path: str | Path, image_root: str | Path | None = None, off_by_one: bool = False,
                       check_files: bool = True) -> Dataset:
     """Read a GeoText-1652 test file: one record per image, ``caption`` a list of query texts.
@@ -242,10 +199,7 @@ def read_geotext_json(path: str | Path, image_root: str | Path | None = None, of
         texts = [texts] if isinstance(texts, str) else texts
         if not all(isinstance(t, str) for t in texts):
             raise DataError(f"{where}: field 'caption' must be a list of strings")
-        image_path = root / rel
-        if check_files:
-            _check_file(image_path, where, "image")
-        images.append(GalleryImage(image_id, image_path, geotext_platform(rel)))
+        images.append(GalleryImage(image_id, _image_file(root / rel, where, check_files), geotext_platform(rel)))
         for j, text in enumerate(texts):
             queries.append(Query(f"{image_id}#{j}", text, image_id))
     labels = dict(zip((i.image_id for i in images), building_labels([i.image_id for i in images], off_by_one)))
@@ -259,9 +213,8 @@ def read_geotext_json(path: str | Path, image_root: str | Path | None = None, of
 def read_queries_file(path: Path) -> list[Query]:
     """RoboSense Track 4 queries: ``q_00001<TAB>text`` per line."""
     queries: list[Query] = []
-    lines = read_text(path, "queries file").splitlines()
     seen: set[str] = set()
-    for number, line in enumerate(lines, start=1):
+    for number, line in enumerate(read_text(path, "queries file").splitlines(), start=1):
         if not line.strip():
             continue
         query_id, tab, text = line.partition("\t")
@@ -277,7 +230,7 @@ def read_queries_file(path: Path) -> list[Query]:
 
 
 @READERS.register("folder", "an image folder plus a queries file (q_00001<TAB>text); no relevance",
-                  options=FolderReaderOptions, argument=None, detect=lambda path: path.is_dir())
+                  argument=None, detect=lambda path: path.is_dir())
 def read_image_folder(path: str | Path, queries: str | Path | None = None) -> Dataset:
     """Every image file under ``path`` and the queries file, if any.
 
@@ -323,5 +276,5 @@ def open_dataset(path: str | Path, split: str | None = None, queries: str | Path
             raise DataError(f"dataset not found: {p}")
         raise DataError(f"{p}: unknown dataset format (expected a captions .jsonl, a GeoText .json or an image folder)")
     given = {"split": split, "queries": queries, "image_root": image_root, "off_by_one": off_by_one or None}
-    accepted = READERS.backend(name).options.model_fields
+    accepted = inspect.signature(READERS.backend(name).factory).parameters
     return READERS.create(name, path=p, **{k: v for k, v in given.items() if v is not None and k in accepted})

@@ -73,13 +73,8 @@ def first_hit_ranks(ranked: np.ndarray | Sequence[Sequence[int]], relevant: Sequ
     """0-based rank of the first relevant item in each ranked list; -1 when none is in the list."""
     ranks = np.full(len(relevant), -1, dtype=np.int64)
     for q, (row, rel) in enumerate(zip(ranked, relevant)):
-        rel_set = set(int(r) for r in rel)
-        if not rel_set:
-            continue
-        for position, item in enumerate(row):
-            if int(item) in rel_set:
-                ranks[q] = position
-                break
+        rel_set = {int(r) for r in rel}
+        ranks[q] = next((position for position, item in enumerate(row) if int(item) in rel_set), -1) if rel_set else -1
     return ranks
 
 

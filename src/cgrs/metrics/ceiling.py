@@ -76,17 +76,9 @@ def ceiling_shares(dataset: Dataset, k: int) -> np.ndarray:
 
 
 def _t2i_maximum(dataset: Dataset, ks: Sequence[int]) -> dict[int, float]:
-    gallery = set(dataset.image_index)
-    counts_per_sentence = []
-    n = 0
-    for qs in _caption_groups(dataset).values():
-        counts = Counter(dataset.queries[q].source_image for q in qs
-                         if dataset.queries[q].source_image in gallery)
-        counts_per_sentence.append(sorted(counts.values(), reverse=True))
-        n += sum(counts.values())
-    if not n:
-        return {int(k): 0.0 for k in ks}
-    return {int(k): 100.0 * sum(sum(c[:k]) for c in counts_per_sentence) / n for k in ks}
+    """The mean of ``ceiling_shares`` over the queries whose own image is in the gallery (0 when none is)."""
+    shares = {int(k): ceiling_shares(dataset, int(k)) for k in ks}
+    return {k: 100.0 * float(np.nansum(s)) / max(1, int((~np.isnan(s)).sum())) for k, s in shares.items()}
 
 
 def _i2t_maximum(dataset: Dataset, ks: Sequence[int]) -> dict[int, float]:

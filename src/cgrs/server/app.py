@@ -32,12 +32,13 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.docs import get_swagger_ui_html
 from fastapi.responses import FileResponse, JSONResponse, Response
 from fastapi.staticfiles import StaticFiles
-from pydantic import BaseModel, Field, ValidationError, create_model
+from pydantic import BaseModel, Field, create_model
 from starlette.concurrency import run_in_threadpool
 from starlette.convertors import Convertor, register_url_convertor
 
 from ..data.dataset import GalleryImage
-from ..errors import CgrsError
+from ..data.filters import parse_where
+from ..errors import CgrsError, DataError
 from ..io import redact
 from ..pipeline import GalleryIndex, Hit, Pipeline
 from .service import PRIVATE_HIT_FIELDS, LRUCache, ProgressFactory, SearchService, ServiceLimits
@@ -169,9 +170,14 @@ def create_app(pipeline: Pipeline, gallery: GalleryIndex, *, limits: ServiceLimi
             raise reject("q", "Field required: a query text with at least one non-space character, or like=<image id>")
         if like is not None and like not in gallery.row_of:
             raise reject("like", "not a gallery image id")
-        options = search_options(dict(near=near and near.split(","), within_km=within, bbox=bbox and bbox.split(","),
-                                      after=after, before=before, folder=folder, platform=platform, min_score=min_score),
-                                 image=like, dedupe=dedupe)
+        try:
+            where = parse_where(near=near, within=within, bbox=bbox, after=after, before=before, folder=folder,
+                                platform=platform, min_score=min_score)
+        except DataError as exc:  # "<parameter> <value>: <why>"
+            name, _, why = str(exc).partition(" ")
+            raise reject(name.rstrip(":"), why) from None
+        options = {"where": where if where.model_fields_set else None, "image": like, "dedupe": dedupe}
+        options = {name: value for name, value in options.items() if value is not None}
         answer = service.lookup(q or "", k, alpha, **options)  # a cache hit is answered on the event loop
         cached = answer is not None
         if answer is None:  # models run in the thread pool, one computation at a time
@@ -246,25 +252,6 @@ class HeadAsGet:
             await send(message)
 
         await self.app(dict(scope, method="GET"), receive, headers_only)
-
-
-WHERE_PARAMS = {"within_km": "within"}  # a field of cgrs.data.filters.Where -> its query parameter, where they differ
-
-
-def search_options(where: dict[str, Any], **options: Any) -> dict[str, Any]:
-    """Keyword arguments of ``Pipeline.search`` for a request: ``where`` (a ``Where`` when a filter is
-    given; its errors are a 422 naming the query parameter) and the options given."""
-    out = {name: value for name, value in options.items() if value is not None}
-    given = {name: value for name, value in where.items() if value is not None}
-    if given:
-        from ..data.filters import Where
-
-        try:
-            out["where"] = Where(**given)
-        except ValidationError as exc:
-            raise RequestValidationError([{**e, "loc": ("query", WHERE_PARAMS.get(e["loc"][0], e["loc"][0]) if e["loc"] else "where")}
-                                          for e in exc.errors()]) from None
-    return out
 
 
 def gallery_root(images: list[GalleryImage]) -> Path:

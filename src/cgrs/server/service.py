@@ -88,14 +88,13 @@ CandidateSet = tuple[Candidates, int]
 Options = tuple[tuple[str, Any], ...]  # keyword arguments of Pipeline.candidates beyond (texts, k), hashable
 
 
-def alpha_note(fusion: FusionSettings, requested: bool = False) -> tuple[str, str]:
-    """(where the alpha came from, the alpha in plain words), without file paths, e.g. ("calibrated for
-    caption transfer", "alpha 1 (calibrated for caption transfer: captions do not change the order)")."""
-    label = "set in the request" if requested and "example" not in fusion.source else fusion.source
+def alpha_note(fusion: FusionSettings, source: str | None = None) -> str:
+    """The alpha in plain words with where it came from (``source``, default the fusion's), e.g.
+    "alpha 1 (calibrated for caption transfer: captions do not change the order)"."""
     a = fusion.alpha
     effect = ("captions do not change the order" if a == 1 else "only the captions decide the order" if a == 0
               else f"the image match weighs {a:g}, the caption match {1 - a:g}")
-    return label, f"alpha {a:g} ({label}: {effect})"
+    return f"alpha {a:g} ({source or fusion.source}: {effect})"
 
 
 class SearchService:
@@ -115,22 +114,14 @@ class SearchService:
         self.started = time.time()
 
     # -- set-up ---------------------------------------------------------------------------------
-    @property
-    def config(self):
-        return self.pipeline.config
-
     @cached_property
     def fusion(self) -> FusionSettings:
         """The default fusion (explicit alpha, calibrated, or the paper's), fixed at start-up."""
         return self.pipeline.fusion_settings()
 
-    def fusion_for(self, alpha: float | None) -> FusionSettings:
-        """The alpha and normalisation of a request: the library's, from one call (no rule of its own here)."""
-        return self.fusion if alpha is None else self.pipeline.fusion_settings(alpha)
-
     @property
     def default_k(self) -> int:
-        return min(self.config.top_k, self.max_k)
+        return min(self.pipeline.config.top_k, self.max_k)
 
     @property
     def max_k(self) -> int:
@@ -155,8 +146,7 @@ class SearchService:
                 step(len(images[start:start + 1024]))
 
     def describe(self) -> dict[str, Any]:
-        pipe, cfg = self.pipeline, self.config
-        source, note = alpha_note(self.fusion)
+        pipe, cfg = self.pipeline, self.pipeline.config
         return {
             "images": len(self.gallery),
             "encoder": pipe.encoder.id,
@@ -167,8 +157,8 @@ class SearchService:
             "top_k": cfg.top_k,
             "max_k": self.max_k,
             "alpha": self.fusion.alpha,
-            "alpha_source": source,
-            "alpha_note": note,
+            "alpha_source": self.fusion.source,
+            "alpha_note": alpha_note(self.fusion),
             "normalization": self.fusion.normalization,
             "max_query_chars": self.limits.max_query_chars,
         }
@@ -231,9 +221,10 @@ class SearchService:
 
     def key(self, query: str, k: int | None, alpha: float | None, options: dict[str, Any] | None = None) -> tuple:
         """The cache key: the query stripped of surrounding white space, k, the options of
-        ``Pipeline.candidates`` (hashable values) and the request's fusion settings."""
+        ``Pipeline.candidates`` (hashable values) and the request's fusion settings (the library's for that
+        alpha, from one call: no rule of its own here)."""
         return (query.strip(), self.default_k if k is None else int(k), tuple(sorted((options or {}).items())),
-                self.fusion_for(alpha))
+                self.fusion if alpha is None else self.pipeline.fusion_settings(alpha))
 
     def lookup(self, query: str, k: int | None = None, alpha: float | None = None, **options: Any) -> dict[str, Any] | None:
         """The cached answer, or None; never runs a model (cheap enough for the event loop)."""
@@ -260,7 +251,8 @@ class SearchService:
         else:
             ranked = rank_candidates(cand, fusion.alpha, fusion.normalization)
             result, summary = self.pipeline.results(self.gallery, ranked, [query])[0], ranked.fusion_summary()
-        answer = {"query": query, "k": k, "alpha": fusion.alpha, "alpha_note": alpha_note(fusion, alpha is not None)[1],
+        source = "set in the request" if alpha is not None and "example" not in fusion.source else None
+        answer = {"query": query, "k": k, "alpha": fusion.alpha, "alpha_note": alpha_note(fusion, source),
                   "fusion": summary, "hits": [self.api_hit(hit) for hit in result.hits], "hidden": getattr(result, "hidden", 0),
                   "timings_ms": dict(getattr(cand, "timings_ms", {})) if not from_cache else {}}
         answer["timings_ms"]["fusion"] = (time.perf_counter() - t) * 1e3
