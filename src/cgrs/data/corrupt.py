@@ -108,8 +108,7 @@ def _defocus_blur(x: np.ndarray, s: int, rng: np.random.Generator, scale: float)
 
 
 def _motion_blur(x: np.ndarray, s: int, rng: np.random.Generator, scale: float) -> np.ndarray:
-    radius, sigma = ((10, 3), (15, 5), (15, 8), (15, 12), (20, 15))[s - 1]
-    radius, sigma = radius * scale, sigma * scale
+    radius, sigma = (v * scale for v in ((10, 3), (15, 5), (15, 8), (15, 12), (20, 15))[s - 1])
     angle = np.deg2rad(rng.uniform(-45, 45))
     width = 2 * int(np.ceil(radius)) + 1                    # ImageMagick's kernel width for a radius
     steps = np.arange(width)
@@ -267,7 +266,6 @@ def corrupt_dataset(dataset: Dataset, corruption: Corruption, out_dir: str | Pat
         >>> foggy = corrupt_dataset(open_dataset(folder, "val"), Corruption("fog", 3), ".cgrs-cache/corrupted")
     """
     folder = Path(out_dir) / f"v{CORRUPTION_VERSION}-seed{seed}" / corruption.name / str(corruption.severity)
-    folder.mkdir(parents=True, exist_ok=True)
     suffix = ".jpg" if corruption.name == "jpeg" else ".png"
     images = []
     for image in dataset.images:

@@ -142,12 +142,10 @@ def parse_where(**strings: str | None) -> Where:
         if field not in Where.model_fields:
             raise DataError(f"unknown filter {key!r}; allowed: near, within, bbox, after, before, folder, platform, "
                             "min_score")
-        given[field] = key
-        values[field] = str(text).strip().lower() if field == "platform" else str(text).strip()
-        if field in _COUNTS:
-            values[field] = values[field].split(",")
-            if len(values[field]) != _COUNTS[field][0]:
-                raise DataError(f"{key} {text!r}: expected {_COUNTS[field][1]}")
+        given[field], value = key, str(text).strip()
+        values[field] = value.lower() if field == "platform" else value.split(",") if field in _COUNTS else value
+        if field in _COUNTS and len(values[field]) != _COUNTS[field][0]:
+            raise DataError(f"{key} {text!r}: expected {_COUNTS[field][1]}")
     try:
         return Where(**values)
     except ValidationError as exc:

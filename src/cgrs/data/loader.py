@@ -57,9 +57,8 @@ def prefetch(batches: Sequence[Sequence[GalleryImage]], prepare: Callable[[list[
 
     pool = ThreadPoolExecutor(1, thread_name_prefix="cgrs-prefetch")
     pending: deque[Future] = deque()
-    upcoming = iter(batches)
     try:
-        for batch in upcoming:
+        for batch in batches:
             pending.append(pool.submit(job, batch))
             if len(pending) > depth:
                 yield pending.popleft().result()

@@ -25,7 +25,7 @@ import os
 import re
 import warnings
 from dataclasses import asdict, dataclass
-from datetime import datetime, timedelta, timezone
+from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Callable, Iterable, Mapping, Sequence
 
@@ -86,11 +86,8 @@ def _place(exif: Image.Exif, size: tuple[int, int]) -> tuple[float | None, float
 def _taken_at(exif: Image.Exif) -> datetime | None:
     sub = exif.get_ifd(0x8769)
     when = datetime.strptime(_text(sub[0x9003])[:19], "%Y:%m:%d %H:%M:%S")
-    offset = _OFFSET.fullmatch(_text(sub.get(0x9011, "")))
-    if offset:
-        sign = -1 if offset.group(1) == "-" else 1
-        when = when.replace(tzinfo=timezone(sign * timedelta(hours=int(offset.group(2)), minutes=int(offset.group(3)))))
-    return when
+    offset = _text(sub.get(0x9011, ""))
+    return when.replace(tzinfo=datetime.strptime(offset, "%z").tzinfo) if _OFFSET.fullmatch(offset) else when
 
 
 def _attempt(read: Callable[..., Any], *args: Any) -> Any:

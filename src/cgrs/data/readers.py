@@ -200,8 +200,7 @@ def read_geotext_json(path: str | Path, image_root: str | Path | None = None, of
         if not all(isinstance(t, str) for t in texts):
             raise DataError(f"{where}: field 'caption' must be a list of strings")
         images.append(GalleryImage(image_id, _image_file(root / rel, where, check_files), geotext_platform(rel)))
-        for j, text in enumerate(texts):
-            queries.append(Query(f"{image_id}#{j}", text, image_id))
+        queries.extend(Query(f"{image_id}#{j}", text, image_id) for j, text in enumerate(texts))
     labels = dict(zip((i.image_id for i in images), building_labels([i.image_id for i in images], off_by_one)))
     by_building: dict[str, set[str]] = defaultdict(set)
     for image in images:

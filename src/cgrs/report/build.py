@@ -49,10 +49,8 @@ def pick_queries(coarse_rank: np.ndarray, final_rank: np.ndarray, sample: int, s
 
     def note(q: int) -> str:
         name = lambda r: "not in the list" if r == depth else f"rank {r + 1}"  # noqa: E731
-        if f[q] < c[q]:
-            return f"reranking moved the first relevant image up: {name(c[q])} -> {name(f[q])}"
-        if f[q] > c[q]:
-            return f"reranking moved the first relevant image down: {name(c[q])} -> {name(f[q])}"
+        if f[q] != c[q]:
+            return f"reranking moved the first relevant image {'up' if f[q] < c[q] else 'down'}: {name(c[q])} -> {name(f[q])}"
         return f"first relevant image unchanged at {name(c[q])}" if c[q] < depth else "no relevant image in the candidates"
 
     return [(int(q), note(int(q))) for q in sorted(chosen)]
@@ -61,14 +59,11 @@ def pick_queries(coarse_rank: np.ndarray, final_rank: np.ndarray, sample: int, s
 def per_class_recall(hit_ranks: Mapping[str, np.ndarray], query_classes: Sequence[str],
                      ks: Sequence[int]) -> dict[str, dict[str, dict[str, float]]]:
     """class -> stage -> ``{"R@K": percent}`` from each stage's 0-based first-hit ranks (-1: missed)."""
-    by_class: dict[str, list[int]] = defaultdict(list)
-    for q, cls in enumerate(query_classes):
-        by_class[cls].append(q)
+    classes = np.asarray(query_classes, dtype=object)
     out: dict[str, dict[str, dict[str, float]]] = {}
-    for cls, members in by_class.items():
-        idx = np.asarray(members)
-        out[cls] = {stage: {f"R@{k}": float(100 * np.mean((ranks[idx] >= 0) & (ranks[idx] < k))) for k in ks}
-                    for stage, ranks in hit_ranks.items()}
+    for cls in dict.fromkeys(query_classes):
+        members = {stage: ranks[classes == cls] for stage, ranks in hit_ranks.items()}
+        out[cls] = {stage: {f"R@{k}": float(100 * np.mean((r >= 0) & (r < k))) for k in ks} for stage, r in members.items()}
     return out
 
 
@@ -103,11 +98,8 @@ def report_data_from_prepared(pipeline, prep, sweep=None, sample: int = 12, titl
     dataset, gallery = prep.dataset, prep.gallery
     evaluation = report_from(pipeline, prep)
     ranked = prep.rank_t2i(evaluation.fusion["alpha"], evaluation.fusion["normalization"])
-    deep = prep.t2i_itc.rows
-    stages_rows = {"coarse": deep}
-    if prep.t2i.rescored:
-        stages_rows["rescored"] = prep.t2i.rows
-    stages_rows["reranked"] = ranked.rows      # the re-ranked top-K, then the rest in coarse order
+    deep = prep.t2i_itc.rows    # reranked: the re-ranked top-K, then the rest in coarse order
+    stages_rows = {"coarse": deep, **({"rescored": prep.t2i.rows} if prep.t2i.rescored else {}), "reranked": ranked.rows}
 
     curve_ks = list(range(1, deep.shape[1] + 1))
     curves = {protocol: {stage: [float(v) for v in recall_at_k(rows, dataset.relevant_indices(protocol), curve_ks).recalls.values()]
@@ -120,11 +112,8 @@ def report_data_from_prepared(pipeline, prep, sweep=None, sample: int = 12, titl
     class_of = dict(classes) if classes else {i: image_class(i) for i in gallery.ids}
     per_class: dict[str, dict[str, dict[str, float]]] = {}
     if protocol and 1 < len(set(class_of.values())) <= MAX_CLASSES:
-        query_classes = []
-        for q, query in enumerate(dataset.queries):
-            source = query.source_image or (gallery.ids[relevant[q][0]] if relevant[q] else None)
-            query_classes.append(class_of.get(source, "?") if source else "?")
-        per_class = per_class_recall(hit_ranks, query_classes, prep.ks)
+        sources = [query.source_image or (gallery.ids[rel[0]] if rel else None) for query, rel in zip(dataset.queries, relevant)]
+        per_class = per_class_recall(hit_ranks, [class_of.get(source, "?") for source in sources], prep.ks)
 
     unique = unique_sentences(dataset)
     pool = np.flatnonzero(unique) if unique.sum() >= min(sample, len(unique)) else np.arange(len(unique))

@@ -241,8 +241,7 @@ class HeadAsGet:
 
     async def __call__(self, scope, receive, send) -> None:
         if scope["type"] != "http" or scope["method"] != "HEAD":
-            await self.app(scope, receive, send)
-            return
+            return await self.app(scope, receive, send)
 
         async def headers_only(message) -> None:
             if message["type"] == "http.response.body":

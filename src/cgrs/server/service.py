@@ -254,11 +254,10 @@ class SearchService:
         source = "set in the request" if alpha is not None and "example" not in fusion.source else None
         answer = {"query": query, "k": k, "alpha": fusion.alpha, "alpha_note": alpha_note(fusion, source),
                   "fusion": summary, "hits": [self.api_hit(hit) for hit in result.hits], "hidden": getattr(result, "hidden", 0),
-                  "timings_ms": dict(getattr(cand, "timings_ms", {})) if not from_cache else {}}
+                  "timings_ms": dict(getattr(cand, "timings_ms", {})) if not from_cache else {},
+                  "stage1_cached": from_cache, "batch": 0 if from_cache else batch}
         answer["timings_ms"]["fusion"] = (time.perf_counter() - t) * 1e3
         answer["timings_ms"]["total"] = (time.perf_counter() - started) * 1e3
-        answer["stage1_cached"] = from_cache
-        answer["batch"] = 0 if from_cache else batch
         self.answers.put(key, answer)
         return answer, False
 
