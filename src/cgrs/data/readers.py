@@ -23,13 +23,12 @@ READERS: Registry[Dataset] = Registry("dataset reader")
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp", ".webp", ".gif")
 
-_SPACE = re.compile(r"\s+")
 _PUNCT = str.maketrans({c: " " for c in string.punctuation})
 
 
 def normalize_sentence(text: str) -> str:
     """Lower-case, punctuation to spaces, whitespace folded: the key that makes two captions equal."""
-    return _SPACE.sub(" ", text.lower().translate(_PUNCT)).strip()
+    return " ".join(text.lower().translate(_PUNCT).split())
 
 
 def _require(record: dict[str, Any], name: str, kind: type | tuple[type, ...], where: str) -> Any:

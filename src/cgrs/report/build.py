@@ -36,8 +36,7 @@ def pick_queries(coarse_rank: np.ndarray, final_rank: np.ndarray, sample: int, s
     def take(pool: np.ndarray, n: int) -> None:
         order = [int(q) for q in rng.permutation(pool) if int(q) not in chosen]
         for _ in range(min(n, len(order))):
-            fresh = [q for q in order if groups is None or groups[q] not in seen]
-            q = (fresh or order)[0]
+            q = next((q for q in order if groups is None or groups[q] not in seen), order[0])
             order.remove(q)
             chosen.append(q)
             if groups is not None:

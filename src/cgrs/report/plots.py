@@ -27,6 +27,15 @@ def _save(fig, path: str | Path) -> Path:
     return Path(path)
 
 
+def _grouped_bars(ax, labels: list[str], series: dict[str, list[float]], colours: bool = True, **ticks) -> None:
+    """One group of bars per label, one bar per series (a stage) side by side, stage colours with ``colours``."""
+    width = 0.8 / max(1, len(series))
+    for i, (stage, values) in enumerate(series.items()):
+        ax.bar(np.arange(len(labels)) + (i - (len(series) - 1) / 2) * width, values, width, label=stage,
+               color=STAGE_STYLE.get(stage, {}).get("color") if colours else None)
+    ax.set_xticks(np.arange(len(labels)), labels, **ticks)
+
+
 def recall_curves(ks: list[int], curves: dict[str, dict[str, list[float]]], path: str | Path, title: str = "") -> Path:
     """Recall@K over K (integer ticks), one panel per protocol, one line per stage (coarse dashed, reranked solid)."""
     from matplotlib.ticker import MaxNLocator
@@ -46,14 +55,9 @@ def per_class_bars(per_class: dict[str, dict[str, dict[str, float]]], metric: st
     """Grouped bars: ``metric`` (e.g. ``R@5``) of each class, coarse beside reranked; the legend above the axes."""
     classes = sorted(per_class)
     stages = [s for s in ("coarse", "rescored", "reranked") if any(s in per_class[c] for c in classes)]
-    x = np.arange(len(classes))
-    width = 0.8 / max(1, len(stages))
     fig, ax = _pyplot().subplots(figsize=(max(6.0, 0.42 * len(classes) + 2), 3.8))
-    for i, stage in enumerate(stages):
-        values = [per_class[c].get(stage, {}).get(metric, 0.0) for c in classes]
-        ax.bar(x + (i - (len(stages) - 1) / 2) * width, values, width, label=stage,
-               color=STAGE_STYLE.get(stage, {}).get("color"))
-    ax.set_xticks(x, classes, rotation=60, ha="right", fontsize=8)
+    _grouped_bars(ax, classes, {s: [per_class[c].get(s, {}).get(metric, 0.0) for c in classes] for s in stages},
+                  rotation=60, ha="right", fontsize=8)
     ax.set(ylabel=f"{metric} (%)", ylim=(0, 100))
     ax.set_title(title, loc="left", fontsize=10)
     ax.grid(axis="y", alpha=0.3)
@@ -104,11 +108,8 @@ def robustness(report, path: str | Path, protocol: str | None = None, title: str
         if column == len(report.ks) - 1:
             ax.legend(fontsize=7, loc="best")
     bars = fig.add_subplot(grid[1, :])
-    width = 0.8 / len(stages)
-    for j, stage in enumerate(stages):
-        drops = [report.drop(protocol, stage, [c for c in report.corrupted if c.name == n]) for n in names]
-        bars.bar(np.arange(len(names)) + (j - (len(stages) - 1) / 2) * width, drops, width, label=stage)
-    bars.set_xticks(np.arange(len(names)), names, fontsize=8)
+    _grouped_bars(bars, names, {s: [report.drop(protocol, s, [c for c in report.corrupted if c.name == n]) for n in names]
+                                for s in stages}, colours=False, fontsize=8)
     bars.set_ylabel("mean relative drop from clean (%)")
     bars.set_title(f"[{protocol}] relative drop per corruption, mean over severities and K "
                    f"(all: {', '.join(f'{s} {report.drop(protocol, s):.1f}%' for s in stages)})", fontsize=9)
