@@ -69,7 +69,7 @@ def test_evaluate_report_content(report_dir, demo_dir, cache_dir):
     assert text.count('class="query"') == 12
     shown = [src for src in parser.src if src.startswith("thumbs/")]
     assert shown and all(any(src.startswith(f"thumbs/{i}-") for i in ids) for src in shown)
-    assert "Alpha from:" in text and ("calibrated:" in text or "paper default" in text)
+    assert "Alpha from:" in text and ("calibrated for" in text or "the paper's default" in text)
     if "alpha 1: captions do not change the order" in text:      # the calibrated default: one row per query
         assert text.count('class="row"') == 12 and "top-5 (coarse = reranked)" in text and "reranked top-5" not in text
     else:
@@ -129,7 +129,7 @@ def test_demo_states_its_alpha_and_writes_the_report(cache_dir, tmp_path):
     result = CliRunner().invoke(app, ["demo", "--cache-dir", str(cache_dir), "--device", "cpu", "--output", str(tmp_path)])
     assert result.exit_code == 0, result.output
     said = " ".join(result.output.split())
-    assert "fusion: alpha" in said and ("calibrated:" in said or f"paper default {PAPER_ALPHA}" in said)
+    assert "fusion: alpha" in said and ("calibrated for" in said or f"alpha {PAPER_ALPHA} (the paper's default" in said)
     report_md = (tmp_path / "REPORT.md").read_text()
     assert "alpha from:" in report_md and "[index.html](index.html)" in report_md
     page = (tmp_path / "index.html").read_text()
