@@ -124,7 +124,8 @@ def test_readme_python_example_runs(demo_dir, tmp_path, monkeypatch, capsys):
     printed = [line for line in capsys.readouterr().out.splitlines() if line.strip()]
     assert len(printed) == 5 and [line.split()[0] for line in printed] == ["1", "2", "3", "4", "5"]
     ids = {json.loads(line)["image"] for line in (demo_dir / "captions.jsonl").read_text().splitlines()}
-    assert all(any(line.split()[1] in image for image in ids) for line in printed)
+    paths = [Path(line.split()[1]) for line in printed]           # each hit names its file
+    assert all(p.is_absolute() and p.is_file() and f"images/{p.name}" in ids for p in paths)
 
 
 def test_one_string_is_one_query_and_k_must_be_positive(small_gallery, tmp_path):
