@@ -1,6 +1,7 @@
 """Reduced-precision embedding of the ``lite`` encoder: which precision ``auto`` picks on which CPU, the
-folded fused fp32 network against the packaged module, every natively supported precision against fp32
-on real images and texts (cosine >= 0.999 each), the precision in the id, and the prefetching loader."""
+folded fused fp32 network against the packaged module, every natively supported precision (torch) against
+fp32 (ONNX Runtime) on real images and texts (cosine >= 0.999 each), the precision in the id, and the
+prefetching loader."""
 
 from __future__ import annotations
 
@@ -9,10 +10,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from cgrs.cpu import CpuInfo, native_reduced_precisions
 from cgrs.data import GalleryImage, load_image
 from cgrs.data.loader import load_images, prefetch
 from cgrs.encoders import ENCODERS
-from cgrs.encoders.lite import LiteEncoder, TowerPrecision, native_reduced_precisions, resolve_precision, without_precision
+from cgrs.encoders.lite import LiteEncoder, TowerPrecision, module_maps, pool_parts, resolve_precision, without_precision
 from cgrs.errors import CgrsError, ImageLoadError, ModelLoadError
 
 DEMO = Path(__file__).resolve().parent.parent / "src" / "cgrs" / "assets" / "demo" / "images"
@@ -20,7 +22,7 @@ NAMES = ["airplane80", "beach80", "forest80", "harbor80", "storagetanks80", "den
 TEXTS = ["there are many planes at the airport", "a sandy beach next to the blue sea",
          "a dense forest with many green trees", "many boats are docked in the harbor",
          "four white storage tanks", "a dense residential area with many houses and roads"]
-SPR = frozenset({"avx512f", "avx512_bf16", "amx_bf16", "avx512_fp16"})
+SPR = CpuInfo("GenuineIntel", "Sapphire Rapids", frozenset({"avx512f", "avx512_bf16", "amx_bf16", "avx512_fp16"}))
 
 
 def demo_images() -> list:
@@ -37,10 +39,10 @@ def fp32() -> LiteEncoder:
 
 def test_auto_picks_per_tower_by_cpu_flags():
     assert resolve_precision("auto", "cpu", SPR) == TowerPrecision("fp16", "fp32")
-    assert resolve_precision("auto", "cpu", frozenset({"avx512f", "avx512_bf16"})) == TowerPrecision()
-    assert resolve_precision("auto", "cpu", frozenset({"avx2"})) == TowerPrecision()
+    assert resolve_precision("auto", "cpu", CpuInfo("GenuineIntel", "", frozenset({"avx512f", "avx512_bf16"}))) == TowerPrecision()
+    assert resolve_precision("auto", "cpu", CpuInfo("AuthenticAMD", "", frozenset({"avx2"}))) == TowerPrecision()
     assert resolve_precision("auto", "cuda:0") == TowerPrecision("fp16", "fp16")
-    assert resolve_precision("bf16", "cpu", frozenset()) == TowerPrecision("bf16", "bf16")
+    assert resolve_precision("bf16", "cpu", CpuInfo("", "", frozenset())) == TowerPrecision("bf16", "bf16")
     assert native_reduced_precisions("cpu", SPR) == {"bf16", "fp16"}
     assert TowerPrecision().tag == "" and TowerPrecision("fp16", "bf16").tag == "+image-fp16+text-bf16"
     with pytest.raises(ModelLoadError, match="precision"):
@@ -64,9 +66,7 @@ def test_fused_fp32_network_matches_the_module(fp32):
     backbone = fp32.image_backbone
     x = torch.from_numpy(backbone.prepare(demo_images()[:3]))
     with torch.inference_mode():
-        maps = backbone._module_maps(x)
-        ref = torch.cat([maps[n.partition("_")[0]].mean(dim=(2, 3)) if n.endswith("_mean")
-                         else maps[n.partition("_")[0]].amax(dim=(2, 3)) for n in backbone.parts], 1)
+        ref = pool_parts(module_maps(backbone.model, x, {"r3", "r4", "r5", "r6"}), backbone.parts)
         got = backbone._pooled(x)
     np.testing.assert_allclose(got.numpy(), ref.numpy(), rtol=1e-4, atol=1e-4 * float(ref.abs().max()))
 
@@ -74,7 +74,8 @@ def test_fused_fp32_network_matches_the_module(fp32):
 @pytest.mark.parametrize("precision", ["fp16", "bf16", "auto"])
 def test_reduced_precision_agrees_with_fp32(fp32, precision):
     """Every image and text embedding within cosine 0.999 of fp32 (``bf16`` images: 0.998, see
-    bench/results/embed.md; ``auto`` never picks it for images)."""
+    bench/results/embed.md; ``auto`` never picks it for images). fp32 on the CPU is ONNX Runtime, the
+    reduced precisions torch."""
     native = native_reduced_precisions("cpu")
     if precision != "auto" and precision not in native:
         pytest.skip(f"{precision} is not native on this CPU")

@@ -4,7 +4,9 @@ The graph is built statically from the source (every ``import``/``from ... impor
 module, function-level ones included; imports under ``if TYPE_CHECKING:`` are left out because they
 never run; the module lists given to ``import_backends`` count as imports), so a cycle is found
 whichever import happens to run first. A second check imports the library in a fresh interpreter,
-runs a search on the demo gallery and looks at ``sys.modules``.
+runs a search on the demo gallery and looks at ``sys.modules``; a third searches a warm store with the
+embedded default (``cgrs search``, ``Retriever.search``, the HTTP API) and finds no torch, transformers or
+sentence-transformers loaded.
 """
 
 from __future__ import annotations
@@ -170,3 +172,46 @@ def test_import_and_search_load_no_training_module(tmp_path):
     report = json.loads(proc.stdout.strip().splitlines()[-1])
     assert report["hits"] > 0 and report["captioned"] > 0      # both stages ran (captions came from the captioner)
     assert report["training"] == [], f"a search imported training modules: {report['training']}"
+
+
+WARM_SEARCH_SCRIPT = textwrap.dedent("""
+    import json, sys
+    from cgrs.cli import main
+
+    cache = sys.argv[1]
+    sys.argv = ["cgrs", "search", "boats in a harbour", "-n", "3", "--cache-dir", cache]
+    try:
+        main()
+    except SystemExit as exc:
+        assert not exc.code, f"cgrs search exited with {exc.code}"
+    from fastapi.testclient import TestClient
+
+    from cgrs import Retriever
+    from cgrs.assets import DEMO_GALLERY
+    from cgrs.server import create_app
+
+    retriever = Retriever(cache_dir=cache).index(DEMO_GALLERY, split="val")
+    hits = retriever.search("a beach next to the sea", k=3)
+    with TestClient(create_app(retriever.pipeline, retriever.gallery)) as client:
+        status = client.get("/api/search", params={"q": "a beach next to the sea", "k": 3}).status_code
+    print(json.dumps({"hits": len(hits), "http": status,
+                      "heavy": sorted(m for m in ("torch", "transformers", "sentence_transformers") if m in sys.modules)}))
+""")
+
+
+@pytest.mark.slow
+def test_warm_search_imports_no_torch(tmp_path):
+    """The embedded default on a warm store (graphs exported, gallery embedded and searched once before):
+    ``cgrs search``, ``Retriever.search`` and ``/api/search`` run on ONNX Runtime and numpy alone."""
+    env = {**os.environ, "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1")}
+    cache = str(tmp_path / "cache")
+    for command in (["index"], ["search", "a beach next to the sea", "-n", "3"]):   # the store and the graphs warm
+        proc = subprocess.run([sys.executable, "-m", "cgrs", *command, "--cache-dir", cache], capture_output=True,
+                              text=True, env=env, timeout=900)
+        assert proc.returncode == 0, proc.stderr[-3000:]
+    proc = subprocess.run([sys.executable, "-c", WARM_SEARCH_SCRIPT, cache], capture_output=True, text=True, env=env,
+                          timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    report = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert report["hits"] == 3 and report["http"] == 200
+    assert report["heavy"] == [], f"a warm search imported {report['heavy']}"
