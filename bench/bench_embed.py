@@ -1,29 +1,32 @@
-"""Embedding speed of the ``lite`` encoder by precision (issue 12, item 2), with agreement to fp32.
+"""Embedding speed of the ``lite`` encoder: torch against ONNX Runtime, by precision (issues 12 and 21), with
+agreement to torch fp32.
 
-Image tower: images/s (all the model's dihedral views) of
+Image tower, images/s (all the model's dihedral views) on prepared pixels:
 
-- ``before``: the packaged EfficientNet module run eagerly in fp32, NCHW, 16 images a batch (the code
-  before this change: batch norms and ReLU6 as separate passes, "same" padding copied for every conv);
-- ``fp32``: the folded, fused network (``FusedLite0``) in fp32, channels-last;
-- ``fp16`` / ``bf16``: the same in fp16 / the module under bf16 autocast, channels-last (where native);
-- ``auto``: what ``precision="auto"`` picks here;
+- ``torch fp32``: the folded, fused network (``FusedLite0``), one forward per view of 4 images (the CPU path
+  before ONNX Runtime);
+- ``onnx bN``: the ONNX graph (views and head inside), N images (times the views) per forward; ``onnx b4
+  no-spin``: the same with ORT's spinning threads off; ``onnx b4 1 thread``: one intra-op thread;
+- ``torch fp16`` / ``torch bf16``: the torch reduced precisions, where native; ``auto``: what
+  ``precision="auto"`` picks here.
 
-and, end to end from JPEG files, decoding in line with the forward passes (as before) against the
-prefetching loader (``cgrs.data.loader.prefetch``: batch i+1 decoded in threads while batch i runs).
-Text tower: texts/s (MiniLM + head) by precision. All methods are interleaved over rounds
-(``bench/harness.py``); the ratios are medians of per-round ratios. Agreement: cosine of every image and
-text embedding with fp32's (the bar is 0.999 each).
+End to end (``cgrs index``: decode JPEGs in the prefetching loader, every view, write the embedding store),
+images/s of ``Pipeline.embed_gallery`` into a fresh store per round, the torch and ONNX encoders. Text
+tower, texts/s (MiniLM + head), and the ``minilm`` sentence encoder (ONNX against sentence-transformers).
+All methods interleaved over rounds (``bench/harness.py``); ratios are medians of per-round ratios.
+Agreement: the worst and mean cosine of every embedding with torch fp32 (the bar: 0.9999 for ONNX fp32,
+0.999 for the reduced precisions).
 
     .venv/bin/python bench/bench_embed.py                       # writes bench/results/embed.md and .json
-    .venv/bin/python bench/bench_embed.py --images 16 --rounds 1 --out /tmp/embed   # a smoke test
+    .venv/bin/python bench/bench_embed.py --images 16 --texts 64 --rounds 1 --out /tmp/embed   # a smoke test
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import statistics
 import sys
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -31,38 +34,64 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from cgrs.assets import DEMO_GALLERY  # noqa: E402
-from cgrs.data import GalleryImage, read_captions_jsonl  # noqa: E402
-from cgrs.data.loader import load_images, prefetch  # noqa: E402
-from cgrs.encoders.lite import _STAGE_ENDS, LiteEncoder, dihedral, native_reduced_precisions, prepare_image  # noqa: E402
+from cgrs.cpu import native_reduced_precisions  # noqa: E402
+from cgrs.data import read_captions_jsonl  # noqa: E402
+from cgrs.data.loader import load_images  # noqa: E402
+from cgrs.encoders.lite import LiteEncoder  # noqa: E402
+from cgrs.pipeline import Pipeline, PipelineConfig  # noqa: E402
+from cgrs.text import TEXT_ENCODERS  # noqa: E402
+from cgrs.text.minilm import packaged_minilm_path  # noqa: E402
 from harness import header_markdown, idle_verdict, interleaved, load_average, machine_info  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
 
-def before_features(encoder: LiteEncoder, images, batch_size: int = 16) -> np.ndarray:
-    """The pre-change image path: the eager fp32 module, NCHW, one forward per view of 16 images."""
-    import torch
+class TorchLite(LiteEncoder):
+    """The lite encoder with every tower on torch, whatever the device and precision (the reference)."""
 
-    backbone = encoder.image_backbone
-    model, views = backbone.model, encoder.config.views
-    out = np.zeros((len(images), len(views), backbone.dim), dtype=np.float32)
-    with torch.inference_mode():
-        for start in range(0, len(images), batch_size):
-            batch = torch.from_numpy(np.stack([prepare_image(im, backbone.image_size)
-                                               for im in images[start:start + batch_size]]))
-            for j, view in enumerate(views):
-                x = dihedral(batch, view)
-                x = model._swish(model._bn0(model._conv_stem(x)))
-                maps = {}
-                for idx, block in enumerate(model._blocks):
-                    x = block(x)
-                    if idx in _STAGE_ENDS:
-                        maps[_STAGE_ENDS[idx]] = x
-                maps["r6"] = model._swish(model._bn1(model._conv_head(x)))
-                pooled = [maps[p.partition("_")[0]].mean(dim=(2, 3)) if p.endswith("_mean")
-                          else maps[p.partition("_")[0]].amax(dim=(2, 3)) for p in backbone.parts]
-                out[start:start + len(batch), j] = torch.cat(pooled, 1).numpy()
-    return encoder.embed_image_features(out)
+    def _onnx(self, precision: str) -> bool:
+        return False
+
+
+def ort_variant(encoder: LiteEncoder, spinning: bool = True, threads: int = 0) -> LiteEncoder:
+    """A copy of ``encoder`` whose image session has other ONNX Runtime options (same graph)."""
+    import copy
+
+    import onnxruntime as ort
+
+    opts = ort.SessionOptions()
+    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    opts.intra_op_num_threads = threads
+    if not spinning:
+        opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    from cgrs import onnx_cache
+
+    image_session = encoder.image_session
+    graph = next(path for path, s in onnx_cache._SESSIONS.items() if s is image_session)   # the cached file
+    variant = copy.copy(encoder)
+    variant.__dict__["image_session"] = ort.InferenceSession(str(graph), opts, providers=["CPUExecutionProvider"])
+    return variant
+
+
+def batched(encoder: LiteEncoder, batch: int) -> LiteEncoder:
+    import copy
+
+    variant = copy.copy(encoder)
+    variant.onnx_image_batch = batch
+    return variant
+
+
+def index_rate(encoder: LiteEncoder, gallery) -> None:
+    """One ``cgrs index`` of ``gallery`` into a fresh store: the prefetching loader, the encoder, the store."""
+    with tempfile.TemporaryDirectory(prefix="cgrs-bench-embed-") as tmp:
+        pipeline = Pipeline(PipelineConfig(cache_dir=tmp, device="cpu"))
+        pipeline.__dict__["encoder"] = encoder
+        pipeline.embed_gallery(gallery)
+
+
+def agreement(ref: np.ndarray, got: np.ndarray) -> dict:
+    cos = (ref * got).sum(1) / np.linalg.norm(ref, axis=1) / np.linalg.norm(got, axis=1)
+    return {"cos_min": float(cos.min()), "cos_mean": float(cos.mean())}
 
 
 def main() -> None:
@@ -70,82 +99,79 @@ def main() -> None:
     parser.add_argument("--images", type=int, default=64, help="demo images embedded per round")
     parser.add_argument("--texts", type=int, default=1024, help="demo captions embedded per round")
     parser.add_argument("--rounds", type=int, default=5)
-    parser.add_argument("--batch-sizes", default="4,8,16,32", help="images per forward tried for the auto precision")
+    parser.add_argument("--batch-sizes", default="1,2,4,8", help="images per ONNX forward tried")
     parser.add_argument("--out", type=Path, default=RESULTS / "embed", help="writes OUT.md and OUT.json")
     args = parser.parse_args()
 
+    import onnxruntime
+
     info, before = machine_info(), load_average()
     records = read_captions_jsonl(DEMO_GALLERY)
-    gallery = [GalleryImage(image.image_id, image.path) for image in records.images][: args.images]
+    gallery = list(records.images)[: args.images]
     texts = [q.text for q in records.queries][: args.texts]
     pil = load_images(gallery)
-    native = native_reduced_precisions("cpu")
-    precisions = ["fp32"] + [p for p in ("fp16", "bf16") if p in native] + ["auto"]
-    encoders = {p: LiteEncoder(device="cpu", precision=p) for p in precisions}
-    resolved = encoders["auto"].precision
-    ref_img, ref_txt = encoders["fp32"].encode_images(pil), encoders["fp32"].encode_texts(texts)
+    native = sorted(native_reduced_precisions("cpu"))
+    onnx, torch_fp32 = LiteEncoder(device="cpu", precision="fp32"), TorchLite(device="cpu", precision="fp32")
+    encoders = {"torch fp32": torch_fp32, **{f"torch {p}": LiteEncoder(device="cpu", precision=p) for p in native},
+                "auto": LiteEncoder(device="cpu", precision="auto")}
+    pixels = onnx.prepare_images(pil)
+    ref_img, ref_txt = torch_fp32.encode_images(pixels), torch_fp32.encode_texts(texts)
 
-    agreement = {}
-    for p, enc in encoders.items():
-        img, txt = (enc.encode_images(pil), enc.encode_texts(texts)) if p != "fp32" else (ref_img, ref_txt)
-        ci, ct = (ref_img * img).sum(1), (ref_txt * txt).sum(1)
-        agreement[p] = {"image_cos_min": float(ci.min()), "image_cos_mean": float(ci.mean()),
-                        "text_cos_min": float(ct.min()), "text_cos_mean": float(ct.mean()), "id": enc.id}
-    old = before_features(encoders["fp32"], pil)
-    ci = (ref_img * old).sum(1)
-    agreement["before"] = {"image_cos_min": float(ci.min()), "image_cos_mean": float(ci.mean()),
-                           "text_cos_min": 1.0, "text_cos_mean": 1.0, "id": encoders["fp32"].id}
-
-    image_methods = {"before": lambda: before_features(encoders["fp32"], pil)}
-    image_methods.update({p: (lambda e=e: e.encode_images(pil)) for p, e in encoders.items()})
-    auto_backbone = encoders["auto"].image_backbone
-    sizes = [int(b) for b in args.batch_sizes.split(",") if b]
-    for b in sizes:
-        image_methods[f"auto b{b}"] = (lambda b=b: encoders["auto"].embed_image_features(
-            auto_backbone.features(pil, encoders["auto"].config.views, batch_size=b)))
-    chunks = [gallery[s:s + 32] for s in range(0, len(gallery), 32)]
-    auto = encoders["auto"]
-    image_methods["auto files, decode in line"] = lambda: [auto.encode_images(load_images(c)) for c in chunks]
-    image_methods["auto files, prefetched"] = lambda: [auto.encode_images(x) for x in prefetch(chunks, auto.prepare_images)]
+    image_methods = {"torch fp32": lambda: torch_fp32.encode_images(pixels)}
+    variants = {f"onnx b{b}": batched(onnx, int(b)) for b in args.batch_sizes.split(",") if b}
+    variants["onnx b4 no-spin"] = batched(ort_variant(onnx, spinning=False), 4)
+    variants["onnx b4 1 thread"] = batched(ort_variant(onnx, threads=1), 4)
+    image_methods.update({n: (lambda e=e: e.encode_images(pixels)) for n, e in variants.items()})
+    image_methods.update({n: (lambda e=e: e.encode_images(pixels)) for n, e in encoders.items() if n != "torch fp32"})
+    agree = {n: agreement(ref_img, e.encode_images(pixels)) for n, e in {**variants, **encoders}.items()}
     image_timing = interleaved(image_methods, rounds=args.rounds, warmup=1)
-    text_methods = {p: (lambda e=e: e.encode_texts(texts)) for p, e in encoders.items()}
+
+    index_methods = {"index torch fp32": lambda: index_rate(torch_fp32, gallery), "index onnx": lambda: index_rate(onnx, gallery)}
+    index_timing = interleaved(index_methods, rounds=args.rounds, warmup=1)
+
+    st = TEXT_ENCODERS.create(f"st:{packaged_minilm_path()}", device="cpu")
+    minilm = TEXT_ENCODERS.create("minilm", device="cpu")
+    text_methods = {"torch fp32": lambda: torch_fp32.encode_texts(texts), "onnx fp32": lambda: onnx.encode_texts(texts),
+                    **{n: (lambda e=e: e.encode_texts(texts)) for n, e in encoders.items() if n != "torch fp32"},
+                    "minilm sentence-transformers": lambda: st.encode(texts), "minilm onnx": lambda: minilm.encode(texts)}
+    text_agree = {"onnx fp32": agreement(ref_txt, onnx.encode_texts(texts)),
+                  **{n: agreement(ref_txt, e.encode_texts(texts)) for n, e in encoders.items()},
+                  "minilm onnx": agreement(st.encode(texts), minilm.encode(texts))}
     text_timing = interleaved(text_methods, rounds=args.rounds, warmup=1)
     after = load_average()
 
-    def rate(timing, name, n):
-        return n / timing["medians"][name]
-
-    def vs(timing, name, base):
-        return statistics.median(tb / ta for ta, tb in zip(timing["times"][name], timing["times"][base]))
-
-    views = len(encoders["fp32"].config.views)
-    lines = [f"## Embedding speed of the lite encoder by precision (bench/bench_embed.py), {info['cpu']}", "",
-             *header_markdown(info, before, after), "",
-             f"{len(pil)} demo images ({views} dihedral views each), {len(texts)} demo captions; {args.rounds} "
-             f"interleaved rounds after a warm-up; `auto` here = image {resolved.image}, text {resolved.text} "
-             f"(native reduced precisions: {', '.join(sorted(native)) or 'none'}). Speed-ups are medians of per-round "
-             "ratios against `before` (images) or `fp32` (texts).", "",
-             "| image tower | images/s | x before | cosine to fp32, min / mean | id |", "|---|---|---|---|---|"]
+    resolved = encoders["auto"].precision
+    lines = [f"## Embedding speed of the lite encoder, torch and ONNX Runtime (bench/bench_embed.py), {info['cpu']}", "",
+             *header_markdown(info, before, after), f"ONNX Runtime {onnxruntime.__version__}.", "",
+             f"{len(pil)} demo images ({len(onnx.config.views)} dihedral views each), {len(texts)} demo captions; "
+             f"{args.rounds} interleaved rounds after a warm-up; `auto` here = image {resolved.image}, text {resolved.text} "
+             f"(native reduced precisions: {', '.join(native) or 'none'}). Ratios: medians of per-round ratios against "
+             "`torch fp32`.", "",
+             "| image tower (prepared pixels) | images/s | x torch fp32 | cosine to torch fp32, min / mean |", "|---|---|---|---|"]
     for name in image_methods:
-        prec = name.split(" ")[0]
-        agree = agreement.get(prec, agreement["auto"])
-        lines.append(f"| {name} | {rate(image_timing, name, len(pil)):.1f} | {vs(image_timing, name, 'before'):.2f} | "
-                     f"{agree['image_cos_min']:.5f} / {agree['image_cos_mean']:.6f} | `{agree['id']}` |")
-    lines += ["", "| text tower | texts/s | x fp32 | cosine to fp32, min / mean |", "|---|---|---|---|"]
+        a = agree.get(name, {"cos_min": 1.0, "cos_mean": 1.0})
+        lines.append(f"| {name} | {len(pil) / image_timing['medians'][name]:.1f} | "
+                     f"{image_timing['ratio'](name, 'torch fp32'):.2f} | {a['cos_min']:.6f} / {a['cos_mean']:.7f} |")
+    lines += ["", "| `cgrs index` end to end (decode, views, store) | images/s | x torch fp32 |", "|---|---|---|"]
+    for name in index_methods:
+        lines.append(f"| {name} | {len(gallery) / index_timing['medians'][name]:.1f} | "
+                     f"{index_timing['ratio'](name, 'index torch fp32'):.2f} |")
+    lines += ["", "| text | texts/s | x torch fp32 | cosine to the reference, min / mean |", "|---|---|---|---|"]
     for name in text_methods:
-        agree = agreement[name]
-        lines.append(f"| {name} | {rate(text_timing, name, len(texts)):.0f} | {vs(text_timing, name, 'fp32'):.2f} | "
-                     f"{agree['text_cos_min']:.6f} / {agree['text_cos_mean']:.6f} |")
+        a = text_agree.get(name, {"cos_min": 1.0, "cos_mean": 1.0})
+        base = "minilm sentence-transformers" if name.startswith("minilm") else "torch fp32"
+        lines.append(f"| {name} | {len(texts) / text_timing['medians'][name]:.0f} | {text_timing['ratio'](name, base):.2f}"
+                     f"{' (x sentence-transformers)' if base != 'torch fp32' else ''} | {a['cos_min']:.6f} / {a['cos_mean']:.7f} |")
     verdict = idle_verdict(before, after, info["cores"])
-    lines += ["", f"Run verdict: **{verdict}**. The bar: every embedding within cosine 0.999 of fp32; the image "
-              "target: `auto` >= 4x `before`."]
+    lines += ["", f"Run verdict: **{verdict}**. Targets: `index onnx` >= 1.5x `index torch fp32`; ONNX fp32 within "
+              f"cosine 0.9999 of torch fp32 (encoder id `{onnx.id}` unchanged)."]
     text = "\n".join(lines) + "\n"
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.with_suffix(".md").write_text(text)
-    payload = {"machine": info, "load_before": before, "load_after": after, "verdict": verdict,
-               "images": len(pil), "views": views, "texts": len(texts), "rounds": args.rounds,
-               "auto": {"image": resolved.image, "text": resolved.text}, "agreement": agreement,
-               "image_s": image_timing["times"], "text_s": text_timing["times"]}
+    payload = {"machine": info, "onnxruntime": onnxruntime.__version__, "load_before": before, "load_after": after,
+               "verdict": verdict, "images": len(pil), "texts": len(texts), "rounds": args.rounds,
+               "auto": {"image": resolved.image, "text": resolved.text}, "image_agreement": agree, "text_agreement": text_agree,
+               "image_s": image_timing["times"], "index_s": index_timing["times"], "text_s": text_timing["times"]}
     args.out.with_suffix(".json").write_text(json.dumps(payload, indent=2) + "\n")
     print(text)
 

@@ -64,7 +64,7 @@ def test_fused_fp32_network_matches_the_module(fp32):
     import torch
 
     backbone = fp32.image_backbone
-    x = torch.from_numpy(backbone.prepare(demo_images()[:3]))
+    x = torch.from_numpy(fp32.prepare_images(demo_images()[:3]))
     with torch.inference_mode():
         ref = pool_parts(module_maps(backbone.model, x, {"r3", "r4", "r5", "r6"}), backbone.parts)
         got = backbone._pooled(x)

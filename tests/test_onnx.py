@@ -94,7 +94,7 @@ def test_graphs_are_written_once_and_rebuilt_when_stale_or_damaged(tmp_path):
 
     def export() -> bytes:
         exports.append(1)
-        return onnx_cache.export_graph(linear, (torch.zeros(1, 3),), ["x"], ["y"], {"x": {0: "n"}})
+        return onnx_cache.export_graph(linear, (torch.zeros(1, 3),), ["x"], ["y"], [linear])
 
     weights = tmp_path / "weights.bin"
     weights.write_bytes(b"one")

@@ -116,13 +116,23 @@ def session(folder: Path, name: str, recipe: dict, sources: Sequence[Path], expo
         return _SESSIONS[key]
 
 
-def export_graph(module, args: tuple, inputs: list[str], outputs: list[str], dynamic: dict) -> bytes:
-    """``module`` (torch, eval mode) traced on ``args`` into ONNX bytes; ``dynamic``: the ``dynamic_axes``."""
+def export_graph(forward: Callable, args: tuple, inputs: list[str], outputs: list[str], modules: Sequence = (),
+                 dynamic: dict | None = None) -> bytes:
+    """``forward`` (torch tensors in and out, using ``modules``) traced on ``args`` into ONNX bytes; every input
+    and output has a dynamic first axis (``dynamic``: other ``dynamic_axes``)."""
     import torch
+
+    class Graph(torch.nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            self.parts = torch.nn.ModuleList(modules)   # registered: their weights become the graph's initializers
+
+        def forward(self, *tensors):
+            return forward(*tensors)
 
     buffer = io.BytesIO()
     with warnings.catch_warnings(), torch.no_grad():
         warnings.simplefilter("ignore")   # tracer and exporter notes about constants, nothing actionable
-        torch.onnx.export(module.eval(), args, buffer, dynamo=False, opset_version=OPSET, input_names=inputs,
-                          output_names=outputs, dynamic_axes=dynamic)
+        torch.onnx.export(Graph().eval(), args, buffer, dynamo=False, opset_version=OPSET, input_names=inputs,
+                          output_names=outputs, dynamic_axes=dynamic or {name: {0: "n"} for name in inputs + outputs})
     return buffer.getvalue()

@@ -322,15 +322,11 @@ class ImageBackbone:
                 maps = module_maps(self.model, x.contiguous(memory_format=torch.channels_last), self._wanted)
         return pool_parts(maps, self.parts)
 
-    def prepare(self, images: Sequence[Image.Image]) -> np.ndarray:
-        """``prepare_images`` at this backbone's size."""
-        return prepare_images(images, self.image_size)
-
     def features(self, images: Sequence[Image.Image] | np.ndarray, views: Sequence[int] = (0,),
                  batch_size: int | None = None) -> np.ndarray:
         """(n, len(views), dim) float32 pooled features of each image under each dihedral view.
 
-        ``images`` are PIL images or the array ``prepare`` made of them."""
+        ``images`` are PIL images or the array ``prepare_images`` made of them."""
         import torch
 
         pixels = images if isinstance(images, np.ndarray) else None
@@ -339,7 +335,7 @@ class ImageBackbone:
         with torch.inference_mode():
             for start in range(0, len(images), batch_size):
                 chunk = (pixels[start:start + batch_size] if pixels is not None
-                         else self.prepare(images[start:start + batch_size]))
+                         else prepare_images(images[start:start + batch_size], self.image_size))
                 batch = torch.from_numpy(np.ascontiguousarray(chunk)).to(self.device)
                 for j, view in enumerate(views):
                     out[start:start + len(batch), j] = self._pooled(dihedral(batch, view)).cpu().numpy()
@@ -405,9 +401,9 @@ class LiteHeadConfig:
         return self.dim * self.members
 
 
-def part_slices(parts: Sequence[str], chosen: Sequence[str], widths=None) -> np.ndarray:
+def part_slices(parts: Sequence[str], chosen: Sequence[str]) -> np.ndarray:
     """Column numbers of the chosen parts inside features concatenated in the order ``parts``."""
-    width = widths or (lambda name: TEXT_PARTS[name] if name in TEXT_PARTS else part_channels(name))
+    width = lambda name: TEXT_PARTS[name] if name in TEXT_PARTS else part_channels(name)  # noqa: E731
     offsets, start = {}, 0
     for name in parts:
         offsets[name] = (start, start + width(name))
@@ -655,18 +651,12 @@ def _export_image_graph(encoder: LiteEncoder) -> bytes:
     cfg, model, head = encoder.config, build_efficientnet_lite0(encoder.config.image_size), encoder.heads.image
     wanted = {p.partition("_")[0] for p in cfg.image_parts}
 
-    class Graph(torch.nn.Module):
-        def __init__(self) -> None:
-            super().__init__()
-            self.model, self.head = model, head
-
-        def forward(self, pixels):
-            views = torch.cat([dihedral(pixels, v) for v in cfg.views])
-            feats = pool_parts(module_maps(self.model, views, wanted), cfg.image_parts)
-            return self.head(feats).reshape(len(cfg.views), pixels.shape[0], -1).mean(0)
+    def forward(pixels):
+        views = torch.cat([dihedral(pixels, v) for v in cfg.views])
+        return head(pool_parts(module_maps(model, views, wanted), cfg.image_parts)).reshape(len(cfg.views), -1, cfg.out_dim).mean(0)
 
     pixels = torch.zeros(2, 3, cfg.image_size, cfg.image_size)
-    return export_graph(Graph(), (pixels,), ["pixels"], ["embeddings"], {"pixels": {0: "n"}, "embeddings": {0: "n"}})
+    return export_graph(forward, (pixels,), ["pixels"], ["embeddings"], [model, head])
 
 
 def _export_text_head(encoder: LiteEncoder) -> bytes:
@@ -674,17 +664,8 @@ def _export_text_head(encoder: LiteEncoder) -> bytes:
     import torch
 
     cols, head = torch.from_numpy(encoder._text_cols), encoder.heads.text
-
-    class Graph(torch.nn.Module):
-        def __init__(self) -> None:
-            super().__init__()
-            self.head = head
-
-        def forward(self, feats):
-            return self.head(feats[:, cols])
-
-    feats = torch.zeros(2, sum(TEXT_PARTS.values()))
-    return export_graph(Graph(), (feats,), ["features"], ["embeddings"], {"features": {0: "n"}, "embeddings": {0: "n"}})
+    return export_graph(lambda feats: head(feats[:, cols]), (torch.zeros(2, sum(TEXT_PARTS.values())),), ["features"],
+                        ["embeddings"], [head])
 
 
 class LiteOptions(Options):

@@ -110,22 +110,16 @@ def _export(folder: Path) -> bytes:
 
     model = _load_model(folder, attn_implementation="eager")
 
-    class Graph(torch.nn.Module):
-        def __init__(self) -> None:
-            super().__init__()
-            self.model = model
-
-        def forward(self, ids, mask):
-            h = self.model.embeddings(input_ids=ids, token_type_ids=torch.zeros_like(ids))
-            additive = (1.0 - mask[:, None, None, :].to(h.dtype)) * torch.finfo(h.dtype).min
-            states = [h]
-            for layer in self.model.encoder.layer:
-                out = layer(states[-1], attention_mask=additive)
-                states.append(out[0] if isinstance(out, tuple) else out)
-            return pool(states[-1], states[3], mask)
+    def forward(ids, mask):
+        states = [model.embeddings(input_ids=ids, token_type_ids=torch.zeros_like(ids))]
+        additive = (1.0 - mask[:, None, None, :].float()) * torch.finfo(torch.float32).min
+        for layer in model.encoder.layer:
+            out = layer(states[-1], attention_mask=additive)
+            states.append(out[0] if isinstance(out, tuple) else out)
+        return pool(states[-1], states[3], mask)
 
     ids, mask = (torch.from_numpy(a) for a in tokenize(["a short text", "a longer text of a few more words"], folder))
-    return export_graph(Graph(), (ids, mask), ["input_ids", "attention_mask"], ["features"],
+    return export_graph(forward, (ids, mask), ["input_ids", "attention_mask"], ["features"], [model],
                         {"input_ids": {0: "n", 1: "t"}, "attention_mask": {0: "n", 1: "t"}, "features": {0: "n"}})
 
 
