@@ -5,8 +5,8 @@ Image tower, images/s (all the model's dihedral views) on prepared pixels:
 
 - ``torch fp32``: the folded, fused network (``FusedLite0``), one forward per view of 4 images (the CPU path
   before ONNX Runtime);
-- ``onnx bN``: the ONNX graph (views and head inside), N images (times the views) per forward; ``onnx b4
-  no-spin``: the same with ORT's spinning threads off; ``onnx b4 1 thread``: one intra-op thread;
+- ``onnx bN``: the ONNX graph (views and head inside), N images (times the views) per forward; ``no-spin``:
+  the default batch with ORT's spinning threads off; ``1 thread``: with one intra-op thread;
 - ``torch fp16`` / ``torch bf16``: the torch reduced precisions, where native; ``auto``: what
   ``precision="auto"`` picks here.
 
@@ -119,8 +119,8 @@ def main() -> None:
 
     image_methods = {"torch fp32": lambda: torch_fp32.encode_images(pixels)}
     variants = {f"onnx b{b}": batched(onnx, int(b)) for b in args.batch_sizes.split(",") if b}
-    variants["onnx b4 no-spin"] = batched(ort_variant(onnx, spinning=False), 4)
-    variants["onnx b4 1 thread"] = batched(ort_variant(onnx, threads=1), 4)
+    variants[f"onnx b{onnx.onnx_image_batch} no-spin"] = ort_variant(onnx, spinning=False)
+    variants[f"onnx b{onnx.onnx_image_batch} 1 thread"] = ort_variant(onnx, threads=1)
     image_methods.update({n: (lambda e=e: e.encode_images(pixels)) for n, e in variants.items()})
     image_methods.update({n: (lambda e=e: e.encode_images(pixels)) for n, e in encoders.items() if n != "torch fp32"})
     agree = {n: agreement(ref_img, e.encode_images(pixels)) for n, e in {**variants, **encoders}.items()}

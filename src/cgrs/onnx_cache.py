@@ -89,7 +89,10 @@ def graph_bytes(folder: Path, name: str, recipe: dict, sources: Sequence[Path], 
             data = path.read_bytes()
             if hashlib.sha256(data).hexdigest() == meta.get("graph_sha256"):
                 return data
-    data = export()
+    try:
+        data = export()
+    except ImportError as exc:
+        raise ModelLoadError(f"{path}: not made yet, and making it needs torch ({exc})") from exc
     with suppress(OSError):
         folder.mkdir(parents=True, exist_ok=True)
         _write_atomic(path, data)

@@ -556,7 +556,9 @@ class LiteEncoder(DualEncoder):
 
     image_batch_size = 32
     text_batch_size = 256
-    onnx_image_batch = 4    # images per ONNX forward (each with all its views)
+    # images per ONNX forward, each with all its views: 1 is 4 images a forward, small enough for the maps to stay
+    # in cache, as in the torch path (bench/bench_embed.py tries 1, 2, 4 and 8)
+    onnx_image_batch = 1
 
     def __init__(self, folder: str | Path | None = None, device: str | None = None, precision: str = "auto",
                  cache_dir: str | Path | None = None) -> None:
