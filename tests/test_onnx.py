@@ -133,3 +133,15 @@ def test_lite_graphs_live_in_the_given_cache_dir(tmp_path):
     assert isinstance(session, onnxruntime.InferenceSession)
     names = sorted(p.name for p in (tmp_path / "models").iterdir())
     assert [n for n in names if n.startswith("lite-text-")] and all(n.endswith((".onnx", ".json")) for n in names)
+
+
+def test_dihedral_views_are_torch_rot90s():
+    """The views the graphs take (flips and transposes) are the quarter turns and flips the heads were trained on."""
+    import torch
+
+    from cgrs.encoders.lite import dihedral
+
+    x = torch.arange(2 * 3 * 4 * 4, dtype=torch.float32).reshape(2, 3, 4, 4)
+    for view in range(8):
+        ref = torch.rot90(torch.flip(x, dims=(3,)) if view >= 4 else x, k=view % 4, dims=(2, 3))
+        assert torch.equal(dihedral(x, view), ref), view

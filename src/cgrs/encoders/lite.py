@@ -13,8 +13,8 @@ Inference: a tower in fp32 on the CPU runs on ONNX Runtime, heads included (``cg
 exported from these weights at first use, cached under ``<cache_dir>/models``); no torch is imported for
 it. The image graph takes all views of a batch in one forward. Other precisions and devices run on torch:
 the image network with its batch norms folded and its convolutions fused (``FusedLite0``), channels-last,
-in the precision ``resolve_precision`` picks (``auto``: fp16 images where the CPU has AVX512-FP16, where
-torch's fp16 path beats fp32); training reads the torch backbones' features (``cgrs.encoders.lite_features``).
+in the precision ``resolve_precision`` picks (``auto``: fp16 images where the CPU has AVX512-FP16;
+bench/bench_embed.py sets it against ONNX fp32 there); training reads the torch backbones' features (``cgrs.encoders.lite_features``).
 The ONNX fp32 embeddings equal torch's fp32 ones to cosine 0.9999 (tests/test_onnx.py), so the id is the
 same; any precision but fp32 is part of the id.
 
@@ -80,9 +80,8 @@ def dihedral(x, view: int):
     """One of the 8 dihedral transforms of an NCHW batch: view = 4 * flip + quarter turns (``torch.rot90``'s,
     written as flips and transposes, which ONNX has)."""
     x = x.flip(3) if view >= 4 else x
-    turns = view % 4
-    x = x.flip(3).transpose(2, 3) if turns == 1 else x.flip((2, 3)) if turns == 2 else x.transpose(2, 3).flip(3) if turns == 3 else x
-    return x.contiguous()
+    turns = {1: lambda t: t.flip(3).transpose(2, 3), 2: lambda t: t.flip((2, 3)), 3: lambda t: t.transpose(2, 3).flip(3)}
+    return turns.get(view % 4, lambda t: t)(x).contiguous()
 
 
 def backbone_weights() -> Path:
