@@ -49,10 +49,11 @@ class HFDualEncoder(DualEncoder):
                  image_batch_size: int = 32, text_batch_size: int = 128, max_length: int | None = None,
                  revision: str | None = None) -> None:
         import torch
-        import transformers
         from transformers import AutoModel, AutoProcessor
 
-        transformers.utils.logging.disable_progress_bar()   # no "Loading weights n/n" bar
+        from ..text.minilm import quiet_transformers
+
+        quiet_transformers()
         self._torch = torch
         self.device = device or ("cuda" if torch.cuda.is_available() else "cpu")
         torch_dtype = getattr(torch, dtype) if dtype else (torch.float16 if self.device.startswith("cuda") else torch.float32)

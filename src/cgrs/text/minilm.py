@@ -58,12 +58,17 @@ def pool(last, l3, mask):
     return torch.cat([(last * mask).sum(1) / denom, last.masked_fill(mask == 0, -1e4).amax(1), (l3 * mask).sum(1) / denom], 1)
 
 
-def _load_model(folder: str | Path, **kwargs):
+def quiet_transformers():
+    """``transformers``, with its weight-loading progress bar ("Loading weights 103/103") turned off."""
     import transformers
 
-    transformers.utils.logging.disable_progress_bar()   # no "Loading weights 103/103" bar
+    transformers.utils.logging.disable_progress_bar()
+    return transformers
+
+
+def _load_model(folder: str | Path, **kwargs):
     try:
-        return transformers.AutoModel.from_pretrained(str(folder), **kwargs).eval()
+        return quiet_transformers().AutoModel.from_pretrained(str(folder), **kwargs).eval()
     except Exception as exc:
         raise ModelLoadError(f"cannot load the MiniLM text backbone from {folder}: {exc}") from exc
 

@@ -12,22 +12,7 @@ from pydantic import Field
 from ..errors import ModelLoadError
 from ..registry import Options
 from .base import TEXT_ENCODERS, SentenceEncoder
-from .minilm import OnnxMiniLM, packaged_minilm_path
-
-
-def default_device() -> str:
-    import torch
-
-    return "cuda" if torch.cuda.is_available() else "cpu"
-
-
-def _quiet_st():
-    """sentence-transformers, with transformers' weight-loading progress bar off."""
-    import sentence_transformers
-    import transformers
-
-    transformers.utils.logging.disable_progress_bar()
-    return sentence_transformers
+from .minilm import OnnxMiniLM, packaged_minilm_path, quiet_transformers
 
 
 class SentenceOptions(Options):
@@ -62,10 +47,12 @@ class SentenceTransformerEncoder(SentenceEncoder):
     """
 
     def __init__(self, model: str | None = None, device: str | None = None, batch_size: int = 64) -> None:
-        SentenceTransformer = _quiet_st().SentenceTransformer
+        from sentence_transformers import SentenceTransformer
+
+        quiet_transformers()
         source = str(model) if model else str(packaged_minilm_path())
-        try:
-            self.model = SentenceTransformer(source, device=device or default_device())
+        try:   # device None: sentence-transformers picks a GPU where there is one
+            self.model = SentenceTransformer(source, device=device)
         except Exception as exc:
             raise ModelLoadError(f"cannot load sentence-transformers model {source!r}: {exc}") from exc
         self.batch_size = batch_size
@@ -118,7 +105,9 @@ class MeanPoolingEncoder(SentenceTransformerEncoder):
 
     def __init__(self, model: str = "bert-base-uncased", device: str | None = None, batch_size: int = 32,
                  max_length: int = 256) -> None:
-        SentenceTransformer = _quiet_st().SentenceTransformer
+        from sentence_transformers import SentenceTransformer
+
+        quiet_transformers()
         try:  # sentence-transformers >= 6 (5.x: sentence_transformers.models)
             from sentence_transformers.sentence_transformer.modules import Normalize, Pooling, Transformer
         except ImportError:
@@ -126,7 +115,7 @@ class MeanPoolingEncoder(SentenceTransformerEncoder):
         try:
             word = Transformer(str(model), max_seq_length=max_length)
             width = word.get_embedding_dimension() if hasattr(word, "get_embedding_dimension") else word.get_word_embedding_dimension()
-            self.model = SentenceTransformer(modules=[word, Pooling(width, "mean"), Normalize()], device=device or default_device())
+            self.model = SentenceTransformer(modules=[word, Pooling(width, "mean"), Normalize()], device=device)
         except Exception as exc:
             raise ModelLoadError(f"cannot load transformers model {model!r}: {exc}") from exc
         self.batch_size = batch_size
