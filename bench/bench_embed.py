@@ -5,8 +5,9 @@ Image tower, images/s (all the model's dihedral views) on prepared pixels:
 
 - ``torch fp32``: the folded, fused network (``FusedLite0``), one forward per view of 4 images (the CPU path
   before ONNX Runtime);
-- ``onnx bN``: the ONNX graph (views and head inside), N images (times the views) per forward; ``no-spin``:
-  the default batch with ORT's spinning threads off; ``1 thread``: with one intra-op thread;
+- ``onnx bN``: the ONNX graph (views and head inside), N images (times the views) per forward, one forward
+  per core at a time, each on one thread (the default); ``one run, N threads``: one forward at a time on
+  every core (ORT's intra-op threads), spinning or not;
 - ``torch fp16`` / ``torch bf16``: the torch reduced precisions, where native; ``auto``: what
   ``precision="auto"`` picks here.
 
@@ -33,6 +34,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+from cgrs import onnx_cache  # noqa: E402
 from cgrs.assets import DEMO_GALLERY  # noqa: E402
 from cgrs.cpu import native_reduced_precisions  # noqa: E402
 from cgrs.data import read_captions_jsonl  # noqa: E402
@@ -53,24 +55,24 @@ class TorchLite(LiteEncoder):
         return False
 
 
-def ort_variant(encoder: LiteEncoder, spinning: bool = True, threads: int = 0) -> LiteEncoder:
-    """A copy of ``encoder`` whose image session has other ONNX Runtime options (same graph)."""
-    import copy
-
+def one_run_at_a_time(encoder: LiteEncoder, spinning: bool = True):
+    """``encode_images`` of prepared pixels, one forward at a time on a session with every core as intra-op threads."""
     import onnxruntime as ort
+
+    from cgrs import onnx_cache
+    from cgrs.encoders.base import l2_normalize
 
     opts = ort.SessionOptions()
     opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    opts.intra_op_num_threads = threads
+    opts.intra_op_num_threads = onnx_cache.cores()
     if not spinning:
         opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
-    from cgrs import onnx_cache
-
     image_session = encoder.image_session
     graph = next(path for path, s in onnx_cache._SESSIONS.items() if s is image_session)   # the cached file
-    variant = copy.copy(encoder)
-    variant.__dict__["image_session"] = ort.InferenceSession(str(graph), opts, providers=["CPUExecutionProvider"])
-    return variant
+    session = ort.InferenceSession(str(graph), opts, providers=["CPUExecutionProvider"])
+    step = encoder.onnx_image_batch
+    return lambda pixels: l2_normalize(np.concatenate([session.run(None, {"pixels": pixels[i:i + step]})[0]
+                                                       for i in range(0, len(pixels), step)]))
 
 
 def batched(encoder: LiteEncoder, batch: int) -> LiteEncoder:
@@ -118,12 +120,13 @@ def main() -> None:
     ref_img, ref_txt = torch_fp32.encode_images(pixels), torch_fp32.encode_texts(texts)
 
     image_methods = {"torch fp32": lambda: torch_fp32.encode_images(pixels)}
-    variants = {f"onnx b{b}": batched(onnx, int(b)) for b in args.batch_sizes.split(",") if b}
-    variants[f"onnx b{onnx.onnx_image_batch} no-spin"] = ort_variant(onnx, spinning=False)
-    variants[f"onnx b{onnx.onnx_image_batch} 1 thread"] = ort_variant(onnx, threads=1)
-    image_methods.update({n: (lambda e=e: e.encode_images(pixels)) for n, e in variants.items()})
-    image_methods.update({n: (lambda e=e: e.encode_images(pixels)) for n, e in encoders.items() if n != "torch fp32"})
-    agree = {n: agreement(ref_img, e.encode_images(pixels)) for n, e in {**variants, **encoders}.items()}
+    variants = {f"onnx b{b}": batched(onnx, int(b)).encode_images for b in args.batch_sizes.split(",") if b}
+    cores, b = onnx_cache.cores(), onnx.onnx_image_batch
+    variants[f"onnx b{b}, one run, {cores} threads"] = one_run_at_a_time(onnx)
+    variants[f"onnx b{b}, one run, {cores} threads, no spin"] = one_run_at_a_time(onnx, spinning=False)
+    variants.update({n: e.encode_images for n, e in encoders.items() if n != "torch fp32"})
+    image_methods.update({n: (lambda f=f: f(pixels)) for n, f in variants.items()})
+    agree = {n: agreement(ref_img, f(pixels)) for n, f in variants.items()}
     image_timing = interleaved(image_methods, rounds=args.rounds, warmup=1)
 
     index_methods = {"index torch fp32": lambda: index_rate(torch_fp32, gallery), "index onnx": lambda: index_rate(onnx, gallery)}

@@ -9,6 +9,7 @@ The bar for a ``precision`` option: worst cosine >= 0.995 and each strict R@K wi
     .venv/bin/python bench/int8_lite.py                          # every recipe, writes bench/results/int8-lite.json
     .venv/bin/python bench/int8_lite.py --recipes minmax-all --val 32 --calib 16   # a smoke test
     .venv/bin/python bench/int8_lite.py --diagnose minmax-all --val 8
+    .venv/bin/python bench/int8_lite.py --recipes minmax-keep-first-reduce-range --nncf   # needs openvino, nncf
 """
 
 from __future__ import annotations
@@ -106,16 +107,49 @@ def quantize(src: Path, out: Path, calib: np.ndarray, calibrate: str, exclude: s
                     extra_options={"CalibMovingAverage": False, "CalibPercentile": 99.99})
 
 
-def embed(path: Path, pixels: np.ndarray, batch: int = 4) -> tuple[np.ndarray, float]:
-    """(normalised embeddings, images/s)."""
-    import onnxruntime as ort
+def nncf_accuracy_control(src: Path, calib: np.ndarray, check: np.ndarray, max_drop: float) -> tuple[object, dict]:
+    """OpenVINO NNCF (``pip install openvino nncf``): int8 with accuracy control, the metric being the worst
+    cosine to fp32 over ``check`` images (fp32: 1.0): layers go back to fp32 until it drops by <= ``max_drop``.
+    Returns (the compiled OpenVINO model, what NNCF kept in fp32)."""
+    import nncf
+    import openvino as ov
 
-    opts = ort.SessionOptions()
-    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
-    session.run(None, {"pixels": pixels[:batch]})
+    core = ov.Core()
+    model = ov.convert_model(str(src))
+    fp32 = core.compile_model(model, "CPU")
+    ref = np.concatenate([fp32(check[i:i + 1])[0] for i in range(len(check))])
+    ref /= np.linalg.norm(ref, axis=1, keepdims=True)
+
+    def worst_cosine(compiled, items) -> float:
+        got = np.concatenate([compiled(x)[0] for x in items])
+        got /= np.linalg.norm(got, axis=1, keepdims=True)
+        return float((got * ref).sum(1).min())
+
+    calibration = nncf.Dataset([calib[i:i + 1] for i in range(len(calib))])
+    validation = nncf.Dataset([check[i:i + 1] for i in range(len(check))])
+    quantized = nncf.quantize_with_accuracy_control(
+        model, calibration, validation, validation_fn=worst_cosine, max_drop=max_drop, drop_type=nncf.DropType.ABSOLUTE,
+        subset_size=len(calib), ignored_scope=nncf.IgnoredScope(types=["MatMul"]),   # the head stays fp32
+        advanced_accuracy_restorer_parameters=nncf.AdvancedAccuracyRestorerParameters(max_num_iterations=60))
+    kept = [op.get_friendly_name() for op in quantized.get_ops() if op.get_type_name() == "Convolution"
+            and not any(i.get_node().get_type_name() == "FakeQuantize" for i in op.input_values())]
+    return core.compile_model(quantized, "CPU"), {"convolutions_in_fp32": len(kept), "names": kept}
+
+
+def embed(path, pixels: np.ndarray, batch: int = 4) -> tuple[np.ndarray, float]:
+    """(normalised embeddings, images/s) of an ONNX file (ONNX Runtime) or a compiled OpenVINO model."""
+    if isinstance(path, Path):
+        import onnxruntime as ort
+
+        opts = ort.SessionOptions()
+        opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+        run = lambda x: session.run(None, {"pixels": x})[0]  # noqa: E731
+    else:
+        run = lambda x: path(x)[0]  # noqa: E731
+    run(pixels[:batch])
     start = time.perf_counter()
-    out = np.concatenate([session.run(None, {"pixels": pixels[i:i + batch]})[0] for i in range(0, len(pixels), batch)])
+    out = np.concatenate([run(pixels[i:i + batch]) for i in range(0, len(pixels), batch)])
     rate = len(pixels) / (time.perf_counter() - start)
     return out / np.linalg.norm(out, axis=1, keepdims=True), rate
 
@@ -161,6 +195,8 @@ def main() -> None:
     parser.add_argument("--calib", type=int, default=64, help="UCM train images for calibration")
     parser.add_argument("--val", type=int, default=210, help="UCM val images measured (210: all)")
     parser.add_argument("--diagnose", default=None, help="print the per-tensor SQNR of one recipe")
+    parser.add_argument("--nncf", action="store_true", help="also OpenVINO NNCF with accuracy control (worst cosine)")
+    parser.add_argument("--check", type=int, default=64, help="UCM train images NNCF's accuracy control measures")
     parser.add_argument("--out", type=Path, default=RESULTS / "int8-lite.json")
     args = parser.parse_args()
 
@@ -184,7 +220,7 @@ def main() -> None:
         ref, fp32_rate = embed(src, pixels)
         results = {"fp32": {"images_s": round(fp32_rate, 2), **({"recall": strict_t2i(ref, text_emb, val)} if args.val == len(val.images) else {})}}
         print("fp32", results["fp32"])
-        for name in args.recipes.split(","):
+        for name in [r for r in args.recipes.split(",") if r]:
             out = Path(tmp) / f"{name}.onnx"
             started = time.perf_counter()
             quantize(src, out, calib, **RECIPES[name])
@@ -196,6 +232,19 @@ def main() -> None:
                 row["recall"] = strict_t2i(emb, text_emb, val)
             results[name] = row
             print(name, row, flush=True)
+        if args.nncf:   # accuracy control on 64 train images not used for calibration, then measured on val
+            check = encoder.prepare_images(load_images([train.images[i] for i in rng.choice(len(train.images), args.check, replace=False)]))
+            started = time.perf_counter()
+            compiled, kept = nncf_accuracy_control(src, calib, check, max_drop=0.005)
+            emb, rate = embed(compiled, pixels)
+            cos = (emb * ref).sum(1)
+            row = {"quantise_s": round(time.perf_counter() - started, 1), "images_s": round(rate, 2),
+                   "x_fp32": round(rate / fp32_rate, 2), "cos_min": round(float(cos.min()), 5),
+                   "cos_mean": round(float(cos.mean()), 5), **kept}
+            if args.val == len(val.images):
+                row["recall"] = strict_t2i(emb, text_emb, val)
+            results["nncf-accuracy-control"] = row
+            print("nncf-accuracy-control", {k: v for k, v in row.items() if k != "names"}, flush=True)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps({"calib_images": args.calib, "val_images": args.val, "results": results}, indent=2) + "\n")
 

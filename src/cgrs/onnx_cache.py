@@ -35,6 +35,11 @@ _SESSIONS: dict[Path, Any] = {}
 _LOCK = threading.Lock()
 
 
+def cores() -> int:
+    """CPUs this process may run on."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
 def models_dir(cache_dir: str | Path | None = None) -> Path:
     """``<cache_dir>/models``; ``cache_dir`` None: ``CGRS_CACHE_DIR``, else ``platformdirs.user_cache_dir("cgrs")``."""
     if cache_dir is None:
@@ -101,8 +106,10 @@ def graph_bytes(folder: Path, name: str, recipe: dict, sources: Sequence[Path], 
     return data
 
 
-def session(folder: Path, name: str, recipe: dict, sources: Sequence[Path], export: Callable[[], bytes]):
-    """The process's ONNX Runtime session of the graph ``folder/name.onnx`` (see ``graph_bytes``), made once."""
+def session(folder: Path, name: str, recipe: dict, sources: Sequence[Path], export: Callable[[], bytes],
+            threads: int | None = None):
+    """The process's ONNX Runtime session of the graph ``folder/name.onnx`` (see ``graph_bytes``), made once;
+    ``threads`` per run (None: every core)."""
     key = folder / f"{name}.onnx"
     with _LOCK:
         if key not in _SESSIONS:
@@ -110,7 +117,7 @@ def session(folder: Path, name: str, recipe: dict, sources: Sequence[Path], expo
 
             opts = ort.SessionOptions()
             opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-            opts.intra_op_num_threads = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 0
+            opts.intra_op_num_threads = threads or cores()
             data = graph_bytes(folder, name, recipe, sources, export)
             try:
                 _SESSIONS[key] = ort.InferenceSession(data, opts, providers=["CPUExecutionProvider"])

@@ -27,6 +27,7 @@ from __future__ import annotations
 import hashlib
 import json
 import re
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -38,7 +39,7 @@ from PIL import Image
 from ..cpu import CpuInfo, native_reduced_precisions
 from ..errors import ModelLoadError
 from ..fingerprint import file_digest
-from ..onnx_cache import export_graph, models_dir, session
+from ..onnx_cache import cores, export_graph, models_dir, session
 from ..registry import Options
 from ..text.minilm import TEXT_PARTS, OnnxMiniLM, TextBackbone
 from .base import ENCODERS, DualEncoder, l2_normalize
@@ -556,7 +557,8 @@ class LiteEncoder(DualEncoder):
     image_batch_size = 32
     text_batch_size = 256
     # images per ONNX forward, each with all its views: 1 is 4 images a forward, small enough for the maps to stay
-    # in cache, as in the torch path (bench/bench_embed.py tries 1, 2, 4 and 8)
+    # in cache, as in the torch path; the forwards run one per core, each on one thread, which spares the small
+    # convolutions the threads' synchronisation (bench/bench_embed.py tries other batches and one 2-thread run)
     onnx_image_batch = 1
 
     def __init__(self, folder: str | Path | None = None, device: str | None = None, precision: str = "auto",
@@ -588,15 +590,16 @@ class LiteEncoder(DualEncoder):
     def _onnx(self, precision: str) -> bool:
         return self.device == "cpu" and precision == "fp32"
 
-    def _session(self, tower: str, export):
+    def _session(self, tower: str, export, threads: int | None = None):
         recipe = {"graph": f"lite-{tower}", "version": 1, "heads_sha256": self.digest, "config": self.config.to_dict()}
         name = f"lite-{tower}-{hashlib.sha256(json.dumps(recipe, sort_keys=True).encode()).hexdigest()[:16]}"
-        return session(models_dir(self.cache_dir), name, recipe, [backbone_weights()] if tower == "image" else [], export)
+        sources = [backbone_weights()] if tower == "image" else []
+        return session(models_dir(self.cache_dir), name, recipe, sources, export, threads)
 
     @cached_property
     def image_session(self):
-        """ONNX Runtime: pixels (n, 3, s, s) -> the mean over the views of the head's outputs (n, dim)."""
-        return self._session("image", lambda: _export_image_graph(self))
+        """ONNX Runtime, one thread a run: pixels (n, 3, s, s) -> the mean over the views of the head's outputs."""
+        return self._session("image", lambda: _export_image_graph(self), threads=1)
 
     @cached_property
     def text_session(self):
@@ -628,9 +631,10 @@ class LiteEncoder(DualEncoder):
         if not self._onnx(self.precision.image):
             return self.embed_image_features(self.image_backbone.features(images, self.config.views))
         pixels = images if isinstance(images, np.ndarray) else self.prepare_images(images)
-        step = self.onnx_image_batch
-        return l2_normalize(np.concatenate([self.image_session.run(None, {"pixels": pixels[s:s + step]})[0]
-                                            for s in range(0, len(pixels), step)]))
+        step, run = self.onnx_image_batch, self.image_session.run
+        with ThreadPoolExecutor(cores()) as pool:
+            out = pool.map(lambda s: run(None, {"pixels": pixels[s:s + step]})[0], range(0, len(pixels), step))
+            return l2_normalize(np.concatenate(list(out)))
 
     def prepare_images(self, images: Sequence[Image.Image]) -> np.ndarray:
         """The network input of ``images`` (resized, scaled): ``encode_images`` takes it in their place.
