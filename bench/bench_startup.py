@@ -173,9 +173,10 @@ def main() -> None:
     for name, runs in results["warm"].items():
         cold, first = results["cold"].get(name), results["cold_process_warm_store"].get(name)
         cells = [f"{v:.1f} s" if v is not None else "" for v in (cold, first)]
-        lines.append(f"| `cgrs {name}` | {cells[0]} | {cells[1]} | {med[name]:.2f} s | {', '.join(f'{t:.2f}' for t in runs)} |")
+        label = "`cgrs --help`" if name == "help" else f"`cgrs {name}`"
+        lines.append(f"| {label} | {cells[0]} | {cells[1]} | {med[name]:.2f} s | {', '.join(f'{t:.2f}' for t in runs)} |")
     lines += ["", "Heavy packages imported (their modules' own import time in a warm `-X importtime` run, ms; absent = not imported):",
-              "", "| package | " + " | ".join(f"`cgrs {n}`" for n in results["imports_ms"]) + " |",
+              "", "| package | " + " | ".join(f"`cgrs {'--help' if n == 'help' else n}`" for n in results["imports_ms"]) + " |",
               "|---|" + "---|" * len(results["imports_ms"])]
     for pkg in HEAVY:
         cells = [f"{ms[pkg]:.0f}" if pkg in ms else "absent" for ms in results["imports_ms"].values()]
