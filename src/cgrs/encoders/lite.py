@@ -41,7 +41,7 @@ from ..errors import ModelLoadError
 from ..fingerprint import file_digest
 from ..onnx_cache import cores, export_graph, models_dir, session
 from ..registry import Options
-from ..text.minilm import TEXT_PARTS, OnnxMiniLM, TextBackbone
+from ..text.minilm import TEXT_PARTS, OnnxMiniLM, TextBackbone, torch_dtype
 from .base import ENCODERS, DualEncoder, l2_normalize
 
 ASSETS = Path(__file__).resolve().parent.parent / "assets"
@@ -133,7 +133,6 @@ def prepare_image(image: Image.Image, size: int = IMAGE_SIZE) -> np.ndarray:
 
 
 PRECISIONS = ("auto", "fp32", "bf16", "fp16")
-_TORCH_DTYPES = {"bf16": "bfloat16", "fp16": "float16"}
 
 
 @dataclass(frozen=True)
@@ -175,13 +174,6 @@ def resolve_precision(precision: str, device: str = "cpu", info: CpuInfo | None 
     if str(device).startswith("cuda"):
         return TowerPrecision("fp16", "fp16")
     return TowerPrecision("fp16" if "fp16" in native_reduced_precisions(device, info) else "fp32", "fp32")
-
-
-def torch_dtype(precision: str):
-    """``fp32`` / ``bf16`` / ``fp16`` -> the torch dtype."""
-    import torch
-
-    return getattr(torch, _TORCH_DTYPES.get(precision, "float32"))
 
 
 class FusedLite0:

@@ -48,6 +48,13 @@ def tokenize(texts: Sequence[str], folder: str | Path | None = None) -> tuple[np
             np.array([e.attention_mask for e in encodings], dtype=np.int64))
 
 
+def torch_dtype(precision: str):
+    """``fp32`` / ``bf16`` / ``fp16`` -> the torch dtype."""
+    import torch
+
+    return {"bf16": torch.bfloat16, "fp16": torch.float16}.get(precision, torch.float32)
+
+
 def pool(last, l3, mask):
     """torch: (n, 1152) float32 pooled parts of the last and layer-3 states over the real tokens (``mask`` 1)."""
     import torch
@@ -95,9 +102,9 @@ class TextBackbone:
         """(n, dim) float32: [mean of last layer, max of last layer, mean of layer 3] over real tokens."""
         import torch
 
-        dtype = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(self.precision)
         out = np.zeros((len(texts), self.dim), dtype=np.float32)
-        autocast = torch.autocast(device_type=str(self.device).split(":")[0], dtype=dtype, enabled=dtype is not None)
+        autocast = torch.autocast(device_type=str(self.device).split(":")[0], dtype=torch_dtype(self.precision),
+                                  enabled=self.precision != "fp32")
         with torch.inference_mode():
             for start in range(0, len(texts), batch_size):
                 ids, mask = (torch.from_numpy(a).to(self.device)
