@@ -18,8 +18,6 @@ from urllib.parse import urlparse
 from .errors import ModelLoadError
 from .io import file_sha256
 
-file_digest = file_sha256  # TODO(lead): lite.py still imports this name
-
 WEIGHT_SUFFIXES = (".safetensors", ".bin", ".pt", ".pth", ".ckpt", ".gguf", ".npy", ".onnx")
 CONFIG_FILES = ("config.json", "generation_config.json", "preprocessor_config.json", "processor_config.json",
                 "tokenizer.json", "tokenizer_config.json", "vocab.txt", "special_tokens_map.json")

@@ -50,6 +50,20 @@ def load_json(path: str | Path, what: str = "file") -> Any:
         raise DataError(f"{path}: invalid JSON ({exc.msg} at line {exc.lineno}, column {exc.colno})") from exc
 
 
+def default_cache_dir() -> Path:
+    """Where the stores live when nothing says otherwise: ``CGRS_CACHE_DIR``, else the user's cache
+    folder (``platformdirs.user_cache_dir("cgrs")``, e.g. ``~/.cache/cgrs`` on Linux).
+
+    Example:
+        >>> default_cache_dir()  # doctest: +SKIP
+        PosixPath('/home/me/.cache/cgrs')
+    """
+    import platformdirs
+
+    value = os.environ.get("CGRS_CACHE_DIR", "").strip()
+    return Path(value).expanduser() if value else Path(platformdirs.user_cache_dir("cgrs"))
+
+
 def file_sha256(path: str | Path) -> str:
     """sha256 (hex) of a file's bytes, read in blocks: image content keys, weight fingerprints, batch files."""
     with open(path, "rb") as handle:

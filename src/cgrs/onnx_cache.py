@@ -27,8 +27,8 @@ from contextlib import suppress
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
-from .errors import ModelLoadError
-from .fingerprint import file_digest
+from .errors import DataError, ModelLoadError
+from .io import atomic_write, default_cache_dir, file_sha256
 
 OPSET = 17
 _SESSIONS: dict[Path, Any] = {}
@@ -41,26 +41,8 @@ def cores() -> int:
 
 
 def models_dir(cache_dir: str | Path | None = None) -> Path:
-    """``<cache_dir>/models``; ``cache_dir`` None: ``CGRS_CACHE_DIR``, else ``platformdirs.user_cache_dir("cgrs")``."""
-    if cache_dir is None:
-        import platformdirs
-
-        value = os.environ.get("CGRS_CACHE_DIR", "").strip()
-        cache_dir = Path(value).expanduser() if value else Path(platformdirs.user_cache_dir("cgrs"))
-    return Path(cache_dir).absolute() / "models"
-
-
-def _write_atomic(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}-{threading.get_ident()}.tmp")
-    try:
-        with open(tmp, "wb") as handle:
-            handle.write(data)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)
-    finally:
-        with suppress(OSError):
-            tmp.unlink()
+    """``<cache_dir>/models``; ``cache_dir`` None: ``default_cache_dir()``."""
+    return Path(cache_dir or default_cache_dir()).absolute() / "models"
 
 
 def _sources(paths: Sequence[Path], known: Any) -> dict[str, list]:
@@ -72,7 +54,7 @@ def _sources(paths: Sequence[Path], known: Any) -> dict[str, list]:
         stat = Path(path).stat()
         memo = known.get(str(path))
         fresh = isinstance(memo, list) and len(memo) == 3 and memo[:2] == [stat.st_size, stat.st_mtime_ns]
-        out[str(path)] = memo if fresh else [stat.st_size, stat.st_mtime_ns, file_digest(path)]
+        out[str(path)] = memo if fresh else [stat.st_size, stat.st_mtime_ns, file_sha256(path)]
     return out
 
 
@@ -98,11 +80,10 @@ def graph_bytes(folder: Path, name: str, recipe: dict, sources: Sequence[Path], 
         data = export()
     except ImportError as exc:
         raise ModelLoadError(f"{path}: not made yet, and making it needs torch ({exc})") from exc
-    with suppress(OSError):
-        folder.mkdir(parents=True, exist_ok=True)
-        _write_atomic(path, data)
+    with suppress(OSError, DataError):  # a read-only cache: the graph lives in memory only
+        atomic_write(path, data)
         sidecar = {"fingerprint": fingerprint, "graph_sha256": hashlib.sha256(data).hexdigest(), "sources": shas, **key}
-        _write_atomic(meta_path, json.dumps(sidecar, indent=1).encode())
+        atomic_write(meta_path, json.dumps(sidecar, indent=1))
     return data
 
 

@@ -26,7 +26,7 @@ from pydantic import Field
 
 from ..data.images import load_image
 from ..errors import DataError, ImageLoadError, ModelLoadError
-from ..fingerprint import hub_revision, weights_fingerprint
+from ..fingerprint import hub_revision, require_hub_copy, weights_fingerprint
 from ..registry import Options
 from .base import CAPTIONERS, Captioner, CaptionJob, CaptionOutcome, downscale, id_value
 from .prompts import PAPER_MAX_TOKENS, PAPER_PROMPT
@@ -76,6 +76,7 @@ def _model_type(model: str, revision: str | None, trust_remote_code: bool) -> tu
             raise ModelLoadError(f"{config}: invalid JSON: {exc}") from exc
     if folder.suffix or model.startswith((".", "/", "~")):
         raise ModelLoadError(f"model folder not found: {folder}")
+    require_hub_copy(model, "captioner transformers", revision)
     try:
         from transformers import AutoConfig
 
@@ -154,8 +155,11 @@ class TransformersCaptioner(Captioner):
         """Load processor and model (done on the first batch)."""
         if self._model is not None:
             return
-        import transformers
         from transformers import AutoProcessor
+
+        from ..text.minilm import quiet_transformers
+
+        transformers = quiet_transformers()
 
         c = self.config
         common = {"revision": c.revision, "trust_remote_code": c.trust_remote_code}

@@ -27,7 +27,7 @@ out = Console(markup=False, emoji=False, highlight=False, soft_wrap=True, width=
 
 ConfigOpt = Annotated[Optional[Path], typer.Option("--config", "-c", help="TOML config file (top level or a [pipeline] table; relative paths are the file's); flags override its values")]
 CacheOpt = Annotated[Optional[Path], typer.Option("--cache-dir", help="where the embedding and caption stores live (default: CGRS_CACHE_DIR, else the user cache folder, e.g. ~/.cache/cgrs)")]
-DeviceOpt = Annotated[Optional[str], typer.Option("--device", help="cpu | cuda | cuda:1 ... (default: cuda when available)")]
+DeviceOpt = Annotated[Optional[str], typer.Option("--device", help="cpu | cuda | cuda:1 | mps (default: cpu for the embedded default, else cuda when available)")]
 SetOpt = Annotated[Optional[list[str]], typer.Option("--set", help="any config value, KEY=VALUE or SECTION.KEY=VALUE, e.g. top_k=30, encoder_options.precision=fp32, captioner_options.concurrency=16 (TOML values; repeatable)")]
 
 # The flags of every command that builds a pipeline, declared once (``pipeline_flags``); None = not given.

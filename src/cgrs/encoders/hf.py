@@ -51,9 +51,11 @@ class HFDualEncoder(DualEncoder):
         import torch
         from transformers import AutoModel, AutoProcessor
 
+        from ..fingerprint import require_hub_copy
         from ..text.minilm import quiet_transformers
 
         quiet_transformers()
+        require_hub_copy(model, "encoder hf", revision)
         self._torch = torch
         self.device = device or ("cuda" if torch.cuda.is_available() else "cpu")
         torch_dtype = getattr(torch, dtype) if dtype else (torch.float16 if self.device.startswith("cuda") else torch.float32)

@@ -38,7 +38,7 @@ from PIL import Image
 
 from ..cpu import CpuInfo, native_reduced_precisions
 from ..errors import ModelLoadError
-from ..fingerprint import file_digest
+from ..io import file_sha256
 from ..onnx_cache import cores, export_graph, models_dir, session
 from ..registry import Options
 from ..text.minilm import TEXT_PARTS, OnnxMiniLM, TextBackbone, torch_dtype
@@ -489,7 +489,7 @@ def save_heads(heads, config: LiteHeadConfig, folder: Path, extra: dict | None =
     folder.mkdir(parents=True, exist_ok=True)
     state = {k: _as_stored(v) for k, v in heads.state_dict().items()}
     save_file(state, str(folder / HEADS_FILE), metadata={"format": "pt", "image": config.image_spec, "text": TEXT_SPEC})
-    digest = file_digest(folder / HEADS_FILE)
+    digest = file_sha256(folder / HEADS_FILE)
     payload = {"model": "lite", **config.to_dict(), "image_spec": config.image_spec, "text_spec": TEXT_SPEC,
                "heads_sha256": digest, **(extra or {})}
     (folder / CONFIG_FILE).write_text(json.dumps(payload, indent=2) + "\n", encoding="utf-8")
@@ -516,7 +516,7 @@ def read_config(folder: Path) -> tuple[LiteHeadConfig, str]:
             part_channels(part)
     except (TypeError, ModelLoadError) as exc:
         raise ModelLoadError(f"{config_path}: bad lite head config ({exc})") from exc
-    return config, file_digest(weights)
+    return config, file_sha256(weights)
 
 
 def load_heads(folder: Path, device: str = "cpu"):
@@ -670,13 +670,11 @@ class LiteOptions(Options):
 
     device: str | None = None
     precision: Literal["auto", "fp32", "bf16", "fp16"] = "auto"
-    cache_dir: str | None = None    # where the ONNX graphs are kept (None: CGRS_CACHE_DIR, else the user cache)
+    cache_dir: Path | None = None   # where the ONNX graphs are kept (the pipeline's cache folder; None: the default one)
 
 
 @ENCODERS.register("lite", "embedded default: frozen EfficientNet-Lite0 + MiniLM with trained heads; lite:<folder> for another",
                    options=LiteOptions, argument="folder")
-def lite_encoder(folder: str | None = None, device: str | None = None,
-                 precision: Literal["auto", "fp32", "bf16", "fp16"] = "auto", cache_dir: str | None = None) -> LiteEncoder:
-    """Embedded default: frozen EfficientNet-Lite0 + MiniLM with trained heads (``lite:<folder>`` for another);
-    ``precision`` and ``cache_dir`` as in ``LiteEncoder`` (``--set 'encoder_options={precision="fp32"}'``-style options)."""
-    return LiteEncoder(folder or None, device=device, precision=precision, cache_dir=cache_dir)
+def lite_encoder(folder: str | None, options: LiteOptions) -> LiteEncoder:
+    """Embedded default (``lite:<folder>`` for another); options as in ``LiteEncoder`` (``--set encoder_options.precision=fp32``)."""
+    return LiteEncoder(folder or None, **options.model_dump())

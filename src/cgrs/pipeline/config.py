@@ -2,30 +2,13 @@
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from ..errors import DataError
-from ..io import load_toml
-
-CACHE_ENV = "CGRS_CACHE_DIR"
-
-
-def default_cache_dir() -> Path:
-    """Where the stores live when nothing says otherwise: ``CGRS_CACHE_DIR``, else the user's cache
-    folder (``platformdirs.user_cache_dir("cgrs")``, e.g. ``~/.cache/cgrs`` on Linux).
-
-    Example:
-        >>> default_cache_dir()  # doctest: +SKIP
-        PosixPath('/home/me/.cache/cgrs')
-    """
-    import platformdirs
-
-    value = os.environ.get(CACHE_ENV, "").strip()
-    return Path(value).expanduser() if value else Path(platformdirs.user_cache_dir("cgrs"))
+from ..io import default_cache_dir, load_toml
 
 
 def check_device(value: str) -> str:
@@ -83,7 +66,7 @@ class PipelineConfig(BaseModel):
         "whole", description="whole: one embedding per caption; max: best line of a multi-line caption")
     cache_dir: Path = Field(default_factory=default_cache_dir,
                             description="embedding store and caption store live here (default_cache_dir())")
-    device: str | None = Field(None, description="cpu | cuda | cuda:<n> | mps; None: cuda when available")
+    device: str | None = Field(None, description="cpu | cuda | cuda:<n> | mps; None: cpu for lite and minilm, else cuda when available")
     image_batch_size: int = Field(32, ge=1)
     workers: int = Field(2, ge=0, description="threads decoding images")
     executor: str = Field("local", description="local | ray (for index and caption)")

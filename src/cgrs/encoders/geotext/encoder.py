@@ -39,7 +39,10 @@ def load_tokenizer(name: str | None):
     """The BERT tokenizer (a local folder or hub id; default bert-base-uncased); a ModelLoadError naming it."""
     from transformers import AutoTokenizer
 
+    from ...fingerprint import require_hub_copy
+
     name = str(name or DEFAULT_TOKENIZER)
+    require_hub_copy(name, "tokenizer")
     try:
         return AutoTokenizer.from_pretrained(name)
     except Exception as exc:
