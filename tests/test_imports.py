@@ -179,7 +179,7 @@ WARM_SEARCH_SCRIPT = textwrap.dedent("""
     from cgrs.cli import main
 
     cache = sys.argv[1]
-    sys.argv = ["cgrs", "search", "boats in a harbour", "-n", "3", "--cache-dir", cache]
+    sys.argv = ["cgrs", "search", "boats in a harbour", "-k", "3", "--cache-dir", cache]
     try:
         main()
     except SystemExit as exc:
@@ -205,7 +205,7 @@ def test_warm_search_imports_no_torch(tmp_path):
     ``cgrs search``, ``Retriever.search`` and ``/api/search`` run on ONNX Runtime and numpy alone."""
     env = {**os.environ, "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1")}
     cache = str(tmp_path / "cache")
-    for command in (["index"], ["search", "a beach next to the sea", "-n", "3"]):   # the store and the graphs warm
+    for command in (["index"], ["search", "a beach next to the sea", "-k", "3"]):   # the store and the graphs warm
         proc = subprocess.run([sys.executable, "-m", "cgrs", *command, "--cache-dir", cache], capture_output=True,
                               text=True, env=env, timeout=900)
         assert proc.returncode == 0, proc.stderr[-3000:]
