@@ -215,3 +215,20 @@ def test_warm_search_imports_no_torch(tmp_path):
     report = json.loads(proc.stdout.strip().splitlines()[-1])
     assert report["hits"] == 3 and report["http"] == 200
     assert report["heavy"] == [], f"a warm search imported {report['heavy']}"
+
+
+def test_cli_help_imports_no_model_library():
+    """`cgrs --help` (and any command's start) pays for no torch, transformers, faiss or matplotlib."""
+    script = textwrap.dedent("""
+        import sys
+        from cgrs.cli import main
+        sys.argv = ["cgrs", "--help"]
+        try:
+            main()
+        except SystemExit:
+            pass
+        heavy = [m for m in ("torch", "transformers", "sentence_transformers", "faiss", "matplotlib") if m in sys.modules]
+        print("HEAVY", heavy, file=sys.stderr)
+    """)
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0 and "HEAVY []" in proc.stderr, proc.stderr[-2000:]
