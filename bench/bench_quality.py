@@ -74,7 +74,7 @@ def main() -> None:
         f"With {n} queries the binomial sampling error of the coarse R@1 is about {se:.1f} points. "
         "Caption transfer (the embedded captioner, not a VLM) returns captions of *other*, similar images: it "
         "mostly restates the class stage 1 already found, so it cannot add the instance detail that GPT-4o "
-        "captions give the paper; `bench/tune_lite.py` measures its settings (none beats the coarse R@1 at alpha 0.3).",
+        "captions give the paper; a tuning script measured its settings (none beat the coarse R@1 at alpha 0.3; removed on 2026-12-17).",
         "", "Best alpha on this split (strict, mean of R@1/5/10): "
         + "; ".join(f"caption pooling `{name}`: alpha {a:.1f} gives "
                     + " / ".join(f"{v[k]:.2f}" for k in sorted(v, key=lambda x: int(x.split('@')[1])))

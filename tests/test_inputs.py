@@ -318,3 +318,20 @@ def test_a_cache_that_takes_no_files_is_used_read_only_where_nothing_must_be_wri
     assert "cgrs: the cache /proc is read-only: using what it holds, storing nothing" in err.getvalue()
     with pytest.raises(DataError, match="--cache-dir /proc: cannot write in /proc"):
         check_cache_dir(Path("/proc"), "--cache-dir", writable=True)
+
+
+def test_a_query_that_is_not_text_is_one_line_before_any_work(tmp_path):
+    """An undecodable shell argument (``$'river \\xff bridge'`` arrives as a lone surrogate) is refused, naming it."""
+    result = run_cli(["search", "river \udcff bridge", "--cache-dir", str(tmp_path / "cache")])
+    assert_one_line_error(result, "surrogate")
+    assert not (tmp_path / "cache").exists()
+
+
+def test_a_missing_server_extra_is_one_line(tmp_path):
+    import subprocess
+    import sys
+
+    script = ("import sys; sys.modules['uvicorn'] = None; sys.argv = ['cgrs', 'serve', '--cache-dir', sys.argv[1]]\n"
+              "from cgrs.cli import main\nmain()")
+    proc = subprocess.run([sys.executable, "-c", script, str(tmp_path / "c")], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and "pip install 'cgrs[server]'" in proc.stderr and "Traceback" not in proc.stderr

@@ -62,7 +62,7 @@ def test_minilm_sentence_vectors_match_sentence_transformers():
     got, ref = onnx.encode(texts), st.encode(texts)
     assert got.shape == ref.shape == (len(texts), 384) and cosines(got, ref).min() >= 0.9999
     np.testing.assert_allclose(np.linalg.norm(got, axis=1), 1.0, atol=1e-5)
-    assert onnx.id == "minilm:all-MiniLM-L6-v2" and onnx.encode([]).shape == (0, 384)
+    assert onnx.id.startswith("minilm:all-MiniLM-L6-v2@") and onnx.encode([]).shape == (0, 384)
 
 
 def test_tokenizer_ids_match_transformers():

@@ -12,7 +12,7 @@ def test_packaged_minilm_and_local_folder_agree(minilm_path):
     assert a.shape == (3, 384) and a.dtype == np.float32
     assert np.allclose(np.linalg.norm(a, axis=1), 1, atol=1e-5)
     assert np.allclose(a, b, atol=1e-5)         # ONNX Runtime (minilm) and sentence-transformers (st:)
-    assert default.id == "minilm:all-MiniLM-L6-v2"
+    assert default.id.startswith("minilm:all-MiniLM-L6-v2@")
     assert default.encode([]).shape == (0, 384)
 
 

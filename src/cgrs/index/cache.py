@@ -11,11 +11,11 @@ import contextlib
 import hashlib
 import json
 import os
-import secrets
 from pathlib import Path
 
 import numpy as np
 
+from ..io import atomic_file
 from .base import VectorIndex
 
 PERSIST_MIN_ROWS = 20_000   # smaller galleries build in well under a second: not worth a file
@@ -52,15 +52,8 @@ def build_cached(index: VectorIndex, vectors: np.ndarray, folder: Path | None, g
         except Exception:  # an unreadable file is rebuilt, never fatal
             pass
     index.build(vectors)
-    tmp = path.with_name(path.name + f".tmp-{secrets.token_hex(4)}")
-    try:
+    with contextlib.suppress(OSError, RuntimeError), atomic_file(path) as tmp:   # saved if it can be, else rebuilt next time
         index.save(tmp)
-        os.replace(tmp, path)
-    except (OSError, RuntimeError):
-        pass
-    finally:
-        with contextlib.suppress(OSError):
-            tmp.unlink()
     for old in sorted(folder.glob("*.index"), key=lambda p: p.stat().st_mtime, reverse=True)[KEEP_INDEXES:]:
         with contextlib.suppress(OSError):
             old.unlink()

@@ -286,7 +286,7 @@ def calibrate(pipeline: Pipeline, dataset: Dataset, settings: CalibrationSetting
                             f"captioner's reference set {captioner.reference.folder}; calibrate caption "
                             "transfer on the split its reference set was built from (--split train)")
     key_of = {image.image_id: image.key for image in dataset.images}
-    folds = []
+    folds, done = [], progress("folds", settings.folds)
     for f, ids in enumerate(assign_folds([image.image_id for image in dataset.images], settings.folds, settings.seed)):
         fold = restrict(dataset, ids, f"{dataset.name}:fold{f + 1}of{settings.folds}")
         pipe = pipeline
@@ -301,5 +301,6 @@ def calibrate(pipeline: Pipeline, dataset: Dataset, settings: CalibrationSetting
                 f"captioner {pipe.captioner.id}")
         if pipe is not pipeline:
             pipe.captioner.close()
+        done(1)
     key = calibration_key(pipeline.config, captioner, pipeline.encoder, pipeline.text_encoder.id)
     return fit(folds, settings, key, dataset.name, pipeline.config.normalization)
