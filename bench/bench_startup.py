@@ -119,7 +119,7 @@ def heavy_imports(importtime_stderr: str) -> dict[str, float]:
 
 def measure(cache: Path, query: str, timeout: float, runs: int) -> dict:
     """Cold, cold-process-warm-store and warm times of each command (warm runs interleaved, the order rotating)."""
-    search = lambda extra=None: time_command(["search", query, "-n", "5", "--cache-dir", str(cache)], timeout, extra)  # noqa: E731
+    search = lambda extra=None: time_command(["search", query, "-k", "5", "--cache-dir", str(cache)], timeout, extra)  # noqa: E731
     serve = lambda extra=None: time_serve(cache, query, timeout, extra)  # noqa: E731
     help_ = lambda extra=None: time_command(["--help"], timeout, extra)  # noqa: E731
     cold = {"search": search()[0]}

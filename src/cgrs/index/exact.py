@@ -90,8 +90,6 @@ DIRECT_ROWS = 2048
 SORT_SCORES = 512  # up to this many, a full sort costs less than the partition's extra steps
 # A mask allowing at most 1/GATHER_FRACTION of the rows gathers them; a denser one masks the scores.
 GATHER_FRACTION = 8
-# OpenBLAS multiplies on the calling thread up to this many multiply-adds (its default threading threshold).
-SERIAL_MACS = 1 << 18
 # Bytes of gathered fp32 rows re-scored per chunk: they stay in the cache while they are summed.
 RESCORE_BYTES = 2 << 20
 # fp32 gallery blocks are at most this many bytes (the resident bound of a memory-mapped search).
@@ -316,13 +314,13 @@ def _segments(gal: PreparedGallery, block: int, use_copy: bool) -> list[tuple[in
 
 
 def _fp32_scores(queries: np.ndarray, rows: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
-    """``queries @ rows.T`` in fp32 through numpy's BLAS; for at most ``FEW_QUERIES`` queries in row chunks
-    of at most ``SERIAL_MACS`` multiply-adds, which OpenBLAS runs on the calling thread (as FAISS runs one
-    query): a threaded call for so little work waits for busy cores."""
+    """``queries @ rows.T`` in fp32 through numpy's BLAS; up to ``FEW_QUERIES`` queries as matrix-vector
+    products, one call each (faster than a matrix product for one row, bench/results/search-epyc.md)."""
     out = np.empty((len(queries), len(rows)), dtype=np.float32) if out is None else out
-    step = len(rows) if len(queries) > FEW_QUERIES else max(1, SERIAL_MACS // (len(queries) * max(1, rows.shape[1])))
-    for start in range(0, len(rows), step):
-        np.matmul(queries, rows[start:start + step].T, out=out[:, start:start + step])
+    if len(queries) > FEW_QUERIES:
+        return np.matmul(queries, rows.T, out=out)
+    for i, query in enumerate(queries):
+        np.dot(rows, query, out=out[i])
     return out
 
 
