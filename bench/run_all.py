@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-ORDER = ["quality", "errors", "robustness", "attempts", "search", "embed", "startup", "rerank", "lite", "openai_captioner", "server", "scale", "geotext"]
+ORDER = ["quality", "errors", "robustness", "attempts", "search", "filter", "embed", "index", "int8", "startup", "rerank", "lite", "openai_captioner", "server", "scale", "geotext"]
 
 
 def _kind(path: Path) -> str:
