@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import time
 from pathlib import Path
 from typing import Annotated, Optional
@@ -121,11 +122,13 @@ def _print_hits(result, top_k: int, k: int) -> None:
     """One query's hits as a table, one row per hit, with the fusion that ranked them."""
     table = Table(title=f"{result.query!r}: {result.fusion.describe()}; top {top_k} re-ranked", title_justify="left")
     hits = result[:k]
-    for column in ("#", "image", "coarse #", "coarse", "caption", "final"):
-        table.add_column(column, no_wrap=True, justify="left" if column == "image" else "right")
+    for column in ("#", "file", "coarse #", "coarse", "caption", "final"):
+        table.add_column(column, no_wrap=True, justify="left" if column == "file" else "right")
     table.add_column("caption (first line)", no_wrap=True, overflow="ellipsis")
     for hit in hits:
-        table.add_row(str(hit.final_rank), hit.image_id, str(hit.coarse_rank), f"{hit.coarse_score:.3f}",
+        relative = os.path.relpath(hit.path) if hit.path else hit.image_id
+        table.add_row(str(hit.final_rank), hit.path if relative.startswith("..") else relative, str(hit.coarse_rank),
+                      f"{hit.coarse_score:.3f}",
                       "-" if hit.caption_score is None else f"{hit.caption_score:.3f}",
                       "-" if hit.final_score is None else f"{hit.final_score:.3f}", (hit.caption or "").strip().split("\n")[0])
     out.print(table)
