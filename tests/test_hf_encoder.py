@@ -41,7 +41,7 @@ def test_tiny_siglip_from_local_folder(tmp_path, minilm_path, demo_dir):
 
 
 def test_missing_model_folder_is_a_clear_error(tmp_path):
-    with pytest.raises(ModelLoadError, match="cannot load dual encoder"):
+    with pytest.raises(ModelLoadError, match="absent"):     # the culprit is named, at once (no hub retries)
         ENCODERS.create(f"hf:{tmp_path / 'absent'}")
 
 
