@@ -31,8 +31,10 @@ DEMO = REPO / "src" / "cgrs" / "assets" / "demo"
 
 @pytest.fixture(scope="session", autouse=True)
 def _default_cache_in_tmp(tmp_path_factory) -> None:
-    """CGRS_CACHE_DIR for the whole session: a temp folder, never the user's cache directory."""
+    """CGRS_CACHE_DIR for the whole session: a temp folder, never the user's cache directory; and one folder
+    of ONNX graphs for every cache the tests make (CGRS_MODELS_DIR: each graph is exported once per session)."""
     os.environ["CGRS_CACHE_DIR"] = str(tmp_path_factory.mktemp("default_cache"))
+    os.environ["CGRS_MODELS_DIR"] = str(tmp_path_factory.mktemp("models"))
 
 
 @dataclass

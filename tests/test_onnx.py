@@ -124,10 +124,12 @@ def test_graphs_are_written_once_and_rebuilt_when_stale_or_damaged(tmp_path):
     assert data == first and not (locked / "models").exists()
 
 
-def test_lite_graphs_live_in_the_given_cache_dir(tmp_path):
-    """``cache_dir`` puts the graphs in ``<cache_dir>/models``; a new process-level cache entry per folder."""
+def test_lite_graphs_live_in_the_given_cache_dir(tmp_path, monkeypatch):
+    """``cache_dir`` puts the graphs in ``<cache_dir>/models`` (``CGRS_MODELS_DIR`` unset); a new process-level
+    cache entry per folder."""
     import onnxruntime
 
+    monkeypatch.delenv("CGRS_MODELS_DIR", raising=False)
     text = LiteEncoder(device="cpu", precision="fp32", cache_dir=tmp_path)
     session = text.text_session
     assert isinstance(session, onnxruntime.InferenceSession)

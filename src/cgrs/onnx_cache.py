@@ -41,8 +41,10 @@ def cores() -> int:
 
 
 def models_dir(cache_dir: str | Path | None = None) -> Path:
-    """``<cache_dir>/models``; ``cache_dir`` None: ``default_cache_dir()``."""
-    return Path(cache_dir or default_cache_dir()).absolute() / "models"
+    """Where the graphs are kept: ``CGRS_MODELS_DIR`` when set (one folder for several caches), else
+    ``<cache_dir>/models`` (``cache_dir`` None: ``default_cache_dir()``)."""
+    shared = os.environ.get("CGRS_MODELS_DIR", "").strip()
+    return Path(shared).expanduser().absolute() if shared else Path(cache_dir or default_cache_dir()).absolute() / "models"
 
 
 def _sources(paths: Sequence[Path], known: Any) -> dict[str, list]:
