@@ -200,11 +200,11 @@ WARM_SEARCH_SCRIPT = textwrap.dedent("""
 
 
 @pytest.mark.slow
-def test_warm_search_imports_no_torch(tmp_path):
+def test_warm_search_imports_no_torch(demo_cache):
     """The embedded default on a warm store (graphs exported, gallery embedded and searched once before):
     ``cgrs search``, ``Retriever.search`` and ``/api/search`` run on ONNX Runtime and numpy alone."""
     env = {**os.environ, "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1")}
-    cache = str(tmp_path / "cache")
+    cache = str(demo_cache)
     for command in (["index"], ["search", "a beach next to the sea", "-k", "3"]):   # the store and the graphs warm
         proc = subprocess.run([sys.executable, "-m", "cgrs", *command, "--cache-dir", cache], capture_output=True,
                               text=True, env=env, timeout=900)

@@ -112,7 +112,7 @@ def test_a_calibrated_zscore_and_an_explicit_alpha_rank_alike_everywhere(small_g
 
 
 @pytest.mark.slow
-def test_readme_python_example_runs(demo_dir, tmp_path, monkeypatch, capsys):
+def test_readme_python_example_runs(demo_dir, demo_cache, tmp_path, monkeypatch, capsys):
     readme = (REPO / "README.md").read_text()
     blocks = re.findall(r"```python\n(.*?)```", readme, flags=re.S)
     assert blocks, "README has no python block"
@@ -120,6 +120,7 @@ def test_readme_python_example_runs(demo_dir, tmp_path, monkeypatch, capsys):
     assert len([line for line in code.splitlines() if line.strip()]) <= 5
     assert '"my_images/"' in code  # the placeholder a user replaces with their folder
     monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("CGRS_CACHE_DIR", str(demo_cache))     # the default cache: the demo embedded once per session
     exec(compile(code.replace('"my_images/"', repr(str(demo_dir))), "README.md", "exec"), {})
     printed = [line for line in capsys.readouterr().out.splitlines() if line.strip()]
     assert len(printed) == 5 and [line.split()[0] for line in printed] == ["1", "2", "3", "4", "5"]

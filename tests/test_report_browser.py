@@ -1,7 +1,6 @@
 """The HTML report for real: ``cgrs evaluate --report DIR`` with the embedded default on the demo
 gallery (UCM-Captions val), then the page in headless Chromium (it renders, every image loads, no
-console errors). The embedding store is pytest's cache folder of the server's browser test, so the
-210 images are embedded once for both (``-p no:cacheprovider``: a tmp folder, embedded each run).
+console errors). The stores are the session's ``demo_cache``, so the 210 images are embedded once.
 
 A screenshot goes to the test's tmp folder, and to docs/report.png with CGRS_UPDATE_SCREENSHOT=1.
 """
@@ -25,9 +24,8 @@ pytestmark = pytest.mark.slow  # embeds 210 images with the 4-view lite encoder 
 
 
 @pytest.fixture(scope="module")
-def cache_dir(tmp_path_factory, request) -> Path:
-    store = getattr(request.config, "cache", None)  # None under -p no:cacheprovider
-    return store.mkdir("cgrs_server_browser") if store is not None else tmp_path_factory.mktemp("report_cache")
+def cache_dir(demo_cache) -> Path:
+    return demo_cache
 
 
 @pytest.fixture(scope="module")

@@ -87,11 +87,7 @@ def server(tmp_path_factory, request):
     port = _free_port()
     base = f"http://127.0.0.1:{port}"
     if _defaults_shipped():
-        # The embedded encoder embeds the 210 images in 4 views (a minute or more on 2 cores): keep its
-        # embedding and caption stores in pytest's cache folder, so only the first run pays for them.
-        store = getattr(request.config, "cache", None)  # None under -p no:cacheprovider
-        cache = store.mkdir("cgrs_server_browser") if store is not None else None
-        flags = []
+        cache, flags = request.getfixturevalue("demo_cache"), []   # the 210 images embedded once per session
     else:
         cache, flags = None, ["--encoder", f"hf:{request.getfixturevalue('tiny_clip')}", "--captioner", "browser-test"]
     cache = cache or tmp_path_factory.mktemp("browser_cache")
