@@ -255,54 +255,6 @@ def test_a_file_name_that_is_not_utf8_is_captioned_shown_and_exported(tmp_path, 
     assert code == 0 and len(out.splitlines()) == 2
 
 
-def _fill(folder: Path) -> Path:
-    """Fill the file system of ``folder`` to the last byte; returns the filler file (delete it to free the disk)."""
-    filler = folder / "filler"
-    fd = os.open(filler, os.O_WRONLY | os.O_CREAT)
-    try:
-        while True:
-            os.write(fd, b"x" * 4096)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-    return filler
-
-
-@pytest.fixture
-def small_disk(tmp_path):
-    """A folder on its own 1 MiB file system (a tmpfs: root only, else the test is skipped)."""
-    disk = tmp_path / "disk"
-    disk.mkdir()
-    if os.geteuid() != 0 or subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(disk)],
-                                           capture_output=True).returncode:
-        pytest.skip("cannot mount a small tmpfs here (test_a_full_disk_is_named_not_called_damaged covers it)")
-    try:
-        yield disk
-    finally:
-        subprocess.run(["umount", str(disk)], check=True)
-
-
-def test_a_full_disk_says_no_space_left_and_keeps_what_was_committed(small_disk, capsys):
-    from cgrs.captioners.store import CaptionStoreError
-
-    db = small_disk / "captions.sqlite"
-    with CaptionStore(db) as store:
-        store.put_many("cap", "ph", [(CaptionOutcome(f"k{i}", text=f"caption {i}"), f"img{i}") for i in range(20)])
-    filler = _fill(small_disk)
-    code, out, err = _run_main(["captions", "check", "--store", str(db)], capsys)
-    assert code == 2 and f"caption store {db}: no space left on device" in err and "damaged" not in err, err
-    with pytest.raises(CaptionStoreError, match="no space left on device"):
-        with CaptionStore(db) as store:
-            store.put_many("cap", "ph", [(CaptionOutcome(f"n{i}", text="x" * 200), f"new{i}") for i in range(500)])
-    fresh = small_disk / "fresh" / "captions.sqlite"
-    with pytest.raises(CaptionStoreError, match=f"caption store {fresh}: no space left on device"):
-        CaptionStore(fresh)
-    filler.unlink()
-    code, out, _ = _run_main(["captions", "check", "--store", str(db)], capsys)
-    assert code == 0 and "is intact: 20 captions" in out  # what was committed before is all there
-
-
 def test_a_full_disk_is_named_not_called_damaged(tmp_path, capsys, monkeypatch):
     """The same without a tmpfs: SQLite's "disk I/O error" on a disk with nothing free."""
     import shutil

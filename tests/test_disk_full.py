@@ -51,3 +51,25 @@ def test_evaluate_output_on_a_full_disk_leaves_no_empty_file(small_disk, small_g
     assert run_cli(["evaluate", "--data", small_gallery, "--cache-dir", tmp_path / "cache", "--t2i-only",
                     "--output-json", target]).code == 0
     assert "sentence" in json.loads(target.read_text())
+
+
+def test_a_full_disk_says_no_space_left_and_keeps_what_was_committed(small_disk):
+    from cgrs.captioners import CaptionOutcome, CaptionStore
+    from cgrs.captioners.store import CaptionStoreError
+
+    db = small_disk / "captions.sqlite"
+    with CaptionStore(db) as store:
+        store.put_many("cap", "ph", [(CaptionOutcome(f"k{i}", text=f"caption {i}"), f"img{i}") for i in range(20)])
+    _fill(small_disk, 0)
+    result = run_cli(["captions", "check", "--store", db])
+    assert result.code == 2 and f"caption store {db}: no space left on device" in result.stderr, result.stderr
+    assert "damaged" not in result.stderr
+    with pytest.raises(CaptionStoreError, match="no space left on device"):
+        with CaptionStore(db) as store:
+            store.put_many("cap", "ph", [(CaptionOutcome(f"n{i}", text="x" * 200), f"new{i}") for i in range(500)])
+    fresh = small_disk / "fresh" / "captions.sqlite"
+    with pytest.raises(CaptionStoreError, match=f"caption store {fresh}: no space left on device"):
+        CaptionStore(fresh)
+    (small_disk / "filler").unlink()
+    result = run_cli(["captions", "check", "--store", db])
+    assert result.code == 0 and "is intact: 20 captions" in result.output  # what was committed before is all there
