@@ -332,6 +332,8 @@ def test_preview_load_more_address_and_exports(server, browser, tmp_path):
     sent = parse_qs(urlparse(request.value.url).query)
     assert sent["like"] == [second] and "q" not in sent
     assert page.inner_text("#like-text") == "like " + second
+    page.wait_for_function("document.querySelector('#status').textContent.includes('images like')", timeout=60_000)
+    assert page.is_hidden("#message") and _dom_order(page)[0] == second   # an answer without a fusion block renders
     assert not errors, errors
     page.close()
 

@@ -234,7 +234,7 @@ function render() {
   grid.dataset.order = state.order;
   grid.dataset.alpha = String(state.alpha);
   plot(hits);
-  footer(answer.fusion.normalization);
+  footer(answer.fusion ? answer.fusion.normalization : state.defaults && state.defaults.normalization);
   const t = answer.timings_ms || {};
   const what = answer.like ? (answer.query ? `“${answer.query}” and images like ${answer.like}` : `images like ${answer.like}`)
     : `“${answer.query}”`;
