@@ -78,6 +78,19 @@ def test_every_index_kind_against_the_oracle(kind, n):
             assert scores.shape == rows.shape == (7, 0)
 
 
+def test_an_approximate_index_returns_only_rows_it_found():
+    """IVF probing 2 of 16 lists under a 20-row mask finds fewer than k allowed rows: the short queries are
+    searched again over every list, so the answer is the oracle's, never a -1 row."""
+    rng = np.random.default_rng(3)
+    gallery, queries = unit(rng.standard_normal((2000, 24))), unit(rng.standard_normal((5, 24)))
+    index = INDEXES.create("faiss-ivf", nlist=16, nprobe=2)
+    index.build(gallery)
+    mask = np.zeros(len(gallery), bool)
+    mask[rng.choice(len(gallery), 20, replace=False)] = True
+    assert index.describe()["nprobe"] == 2
+    check(index, queries, gallery, 10, mask, exact_order=False)
+
+
 def test_filter_before_the_top_k_not_after():
     """The 10 allowed rows all score below the unfiltered top 20: post-filtering that top 20 finds none of
     them, the filtered search returns all 10, best first."""

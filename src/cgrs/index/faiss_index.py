@@ -46,6 +46,10 @@ class _FaissIndex(VectorIndex):
         """FAISS search parameters that restrict a search to ``selector``'s rows."""
         return _faiss().SearchParameters(sel=selector)
 
+    def _exhaustive(self, selector):
+        """Search parameters that visit every row ``selector`` allows (None: this index always does)."""
+        return None
+
     def build(self, vectors: np.ndarray) -> None:
         if vectors.ndim != 2 or len(vectors) == 0:
             raise ValueError(f"{self.name}: need a non-empty (n, d) matrix, got shape {vectors.shape}")
@@ -63,7 +67,8 @@ class _FaissIndex(VectorIndex):
 
     def search(self, queries: np.ndarray, k: int, mask: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Top-k rows; a ``mask`` becomes an ID selector (a bitmap), applied inside the search. An approximate
-        index may find fewer than k allowed rows (rows -1)."""
+        index may find fewer than k rows for a query (a sparse mask, few lists probed): such queries are
+        searched again visiting every row; columns still empty for some query (FAISS's -1, last) are cut."""
         if self._index is None:
             raise RuntimeError(f"{self.name} index searched before build()")
         queries = np.asarray(queries, dtype=np.float32)
@@ -73,13 +78,17 @@ class _FaissIndex(VectorIndex):
         k = min(k, self.size if mask is None else int(np.count_nonzero(mask)))
         if k == 0:
             return no_results(len(queries))
-        params = None
+        params = selector = None
         if mask is not None:
             bitmap = np.packbits(mask, bitorder="little")  # it and the selector live as long as this frame
             selector = _faiss().IDSelectorBitmap(len(bitmap), _faiss().swig_ptr(bitmap))
             params = self._filtered(selector, k)
         scores, indices = self._index.search(np.ascontiguousarray(queries), k, params=params)
-        return scores.astype(np.float32), indices.astype(np.int64)
+        short = np.flatnonzero((indices < 0).any(axis=1))
+        if len(short) and (wider := self._exhaustive(selector)) is not None:
+            scores[short], indices[short] = self._index.search(np.ascontiguousarray(queries[short]), k, params=wider)
+        found = int((indices >= 0).sum(axis=1).min()) if len(indices) else k
+        return scores[:, :found].astype(np.float32), indices[:, :found].astype(np.int64)
 
     def save(self, path: Path) -> None:
         _faiss().write_index(self._index, str(path))
@@ -171,6 +180,9 @@ class FaissHNSW(_FaissIndex):
     def _filtered(self, selector, k: int):
         return _faiss().SearchParametersHNSW(sel=selector, efSearch=max(int(self._index.hnsw.efSearch), k))
 
+    def _exhaustive(self, selector):
+        return _faiss().SearchParametersHNSW(sel=selector, efSearch=self.size)
+
     def search(self, queries: np.ndarray, k: int, mask: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         if self._index is not None and self._index.hnsw.efSearch < k:
             self._index.hnsw.efSearch = k  # the beam must hold k results
@@ -257,6 +269,9 @@ class FaissIVF(_FaissIndex):
 
     def _filtered(self, selector, k: int):
         return _faiss().SearchParametersIVF(sel=selector, nprobe=int(self._index.nprobe))
+
+    def _exhaustive(self, selector):
+        return _faiss().SearchParametersIVF(sel=selector, nprobe=int(self._index.nlist))
 
     def describe(self) -> dict:
         return {"name": self.name, "size": self.size, "nlist": self.nlist, "nprobe": self.nprobe,
