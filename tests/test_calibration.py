@@ -102,6 +102,14 @@ def test_resolve_fusion_order(tmp_path):
 
     fp16 = resolve_fusion(cfg, args[0], Fp16Encoder(), args[2])
     assert (fp16.alpha, fp16.file) == (0.65, str(path))
+    # an encoder whose id names only its weights (hf:, geotext:) is keyed by that id
+    from cgrs.encoders.base import DualEncoder
+
+    class HubEncoder(DualEncoder):
+        id, encode_images, encode_texts = "lite:a@1", None, None
+
+    assert calibration_key(cfg, args[0], HubEncoder(), args[2]) == key
+    assert resolve_fusion(cfg, args[0], HubEncoder(), args[2]).file == str(path)
     # an explicit normalisation takes the calibrated alpha for that normalisation
     none = resolve_fusion(cfg.model_copy(update={"normalization": "none"}), *args)
     assert (none.alpha, none.normalization, none.file) == (0.8, "none", str(path))

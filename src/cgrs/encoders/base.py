@@ -22,10 +22,12 @@ class DualEncoder(ABC):
     """Embeds images and texts into one space; outputs are L2-normalised float32 rows.
 
     ``id`` names the model and its weights: it keys the embedding store, so two encoders with the
-    same id must give the same vectors.
+    same id must give the same vectors. ``model_id`` names the weights alone, what a calibration is
+    keyed by (None: the id; set where the id names more, such as a compute precision).
     """
 
     id: str
+    model_id: str | None = None
     dim: int
     image_batch_size: int = 32
     text_batch_size: int = 128

@@ -209,10 +209,11 @@ def fit(folds: Sequence[Fold], settings: CalibrationSettings, key: dict[str, Any
 # -- resolving the fusion a command uses ---------------------------------------------------------------
 def calibration_key(config, captioner, encoder, text_encoder_id: str) -> dict[str, Any]:
     """What a calibration is valid for: the triple's model ids plus the settings that change the fused lists.
-    ``encoder``: the stage-1 encoder (its ``model_id`` names the weights, not the compute precision, which
-    ``auto`` picks per CPU) or that id."""
+    ``encoder``: the stage-1 encoder (``DualEncoder.model_id`` names its weights, not the compute precision,
+    which ``auto`` picks per CPU) or that id."""
     prompt_hash = None if isinstance(captioner, str) else getattr(captioner, "prompt_hash", None)
-    return {"encoder": getattr(encoder, "model_id", encoder), "captioner": getattr(captioner, "id", captioner),
+    return {"encoder": encoder if isinstance(encoder, str) else encoder.model_id or encoder.id,
+            "captioner": getattr(captioner, "id", captioner),
             "text_encoder": text_encoder_id, "rescorer": config.rescorer, "top_k": int(config.top_k),
             "caption_pooling": config.caption_pooling, "prompt_hash": prompt_hash}
 
