@@ -53,3 +53,15 @@ def test_only_the_reranked_columns_are_fused_the_rest_follow_in_coarse_order():
     assert np.isnan(ranked.final[0, 2:]).all() and ranked.coarse_rank.tolist() == [[2, 1, 3, 4]]
     hits = ranked.hits(0, {r: f"i{r}" for r in range(10, 14)})
     assert [h.final_score is None for h in hits] == [False, False, True, True]
+
+
+@pytest.mark.parametrize("normalization", ["auto", "none", "minmax", "zscore"])
+def test_a_filter_that_leaves_no_candidate_ranks_to_an_empty_list(normalization):
+    import warnings
+
+    empty = np.zeros((2, 0), np.float32)
+    candidates = Candidates(np.zeros((2, 0), np.int64), empty, empty, empty, rescored=True)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no mean-of-empty warning either
+        ranked = rank_candidates(candidates, 0.3, normalization)
+    assert ranked.rows.shape == ranked.final.shape == (2, 0)

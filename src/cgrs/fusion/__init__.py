@@ -73,6 +73,8 @@ def fuse(coarse: np.ndarray, caption: np.ndarray, alpha: float, normalization: s
         raise ValueError(f"alpha must be in [0, 1], got {alpha}")
     norm = NORMALIZERS[resolve_normalization(normalization, rescored=False)]
     coarse, caption = np.asarray(coarse, np.float32), np.asarray(caption, np.float32)
+    if coarse.shape[-1] == 0:  # no candidate (a filter nothing passes): nothing to rescale
+        return coarse.copy()
     return (alpha * norm(coarse) + (1.0 - alpha) * norm(caption)).astype(np.float32)
 
 
