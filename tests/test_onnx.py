@@ -78,10 +78,20 @@ def test_tokenizer_ids_match_transformers():
     np.testing.assert_array_equal(mask, ref["attention_mask"])
 
 
-def test_one_minilm_session_serves_both_text_consumers(encoder):
+def test_one_minilm_session_serves_both_text_consumers(encoder, monkeypatch):
+    """One session, and one forward pass for a query both read (the lite text tower, then the sentence encoder)."""
+    from cgrs.text import minilm
+
     encoder.encode_texts(["a beach"])
     sentence = TEXT_ENCODERS.create("minilm")
     assert sentence.model.session is OnnxMiniLM().session
+    texts = ["a river with a bridge", "a dense forest"]
+    fresh = sentence.encode(texts + ["another"])[:2]
+    calls = []
+    monkeypatch.setattr(minilm, "tokenize", lambda batch, folder=None: calls.append(batch) or tokenize(batch, folder))
+    encoder.encode_texts(texts)
+    np.testing.assert_allclose(sentence.encode(texts), fresh, atol=1e-6)
+    assert len(calls) == 1
 
 
 def test_graphs_are_written_once_and_rebuilt_when_stale_or_damaged(tmp_path):

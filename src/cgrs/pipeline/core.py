@@ -310,9 +310,10 @@ class Pipeline:
         return self.add_caption_scores(gallery, texts, cand, progress) if captions else cand
 
     def add_caption_scores(self, gallery: GalleryIndex, texts: Sequence[str], cand: Candidates,
-                           progress: Progress | None = None) -> Candidates:
+                           progress: Progress | None = None, sentence_vectors: np.ndarray | None = None) -> Candidates:
         """Set ``cand.caption``: cos(text, caption) for the re-ranked columns (captions the store lacks are
-        made first, each distinct image once), ``MISSING_CAPTION_SCORE`` elsewhere. Returns ``cand``."""
+        made first, each distinct image once), ``MISSING_CAPTION_SCORE`` elsewhere; ``sentence_vectors``: the
+        texts already embedded by the sentence encoder. Returns ``cand``."""
         n = max(1, len(texts))
         t = time.perf_counter()
         top = cand.rows[:, :cand.reranked]
@@ -322,7 +323,8 @@ class Pipeline:
         t1 = time.perf_counter()
         cand.caption = np.full(cand.rows.shape, MISSING_CAPTION_SCORE, np.float32)
         if len(texts) and top.size:
-            cand.caption[:, :top.shape[1]] = self.semantic_scores(self.text_encoder.encode(list(texts)), gallery, top)
+            sentences = self.text_encoder.encode(list(texts)) if sentence_vectors is None else sentence_vectors
+            cand.caption[:, :top.shape[1]] = self.semantic_scores(sentences, gallery, top)
         cand.timings_ms.update(captions=(t1 - t) * 1e3 / n, caption_scores=(time.perf_counter() - t1) * 1e3 / n)
         return cand
 

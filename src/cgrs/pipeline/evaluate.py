@@ -115,11 +115,13 @@ def prepare(pipeline: Pipeline, dataset: Dataset, ks: Sequence[int] = DEFAULT_KS
 
     t = time.perf_counter()
     step = progress("encode queries", len(texts))
-    qv = []
-    for start in range(0, len(texts), 256):
+    qv, sv = [], []
+    for start in range(0, len(texts), 256):  # both encoders on one chunk in turn: the default shares MiniLM's pass
         qv.append(pipeline.encode_queries(texts[start:start + 256]))
+        sv.append(pipeline.text_encoder.encode(texts[start:start + 256]))
         step(len(texts[start:start + 256]))
     query_vectors = np.concatenate(qv) if qv else np.zeros((0, gallery.vectors.shape[1]), np.float32)
+    sem_queries = np.concatenate(sv) if sv else None
     timings["encode_queries"] = time.perf_counter() - t
 
     t = time.perf_counter()
@@ -141,9 +143,8 @@ def prepare(pipeline: Pipeline, dataset: Dataset, ks: Sequence[int] = DEFAULT_KS
     timings["captions_failed"] = report.failed
 
     t = time.perf_counter()
-    pipeline.add_caption_scores(gallery, texts, t2i)
+    pipeline.add_caption_scores(gallery, texts, t2i, sentence_vectors=sem_queries)
     if i2t is not None:
-        sem_queries = pipeline.text_encoder.encode(texts)
         i2t.caption = np.full(i2t.rows.shape, MISSING_CAPTION_SCORE, np.float32)
         for i, vec in enumerate(pipeline.caption_vectors(gallery.images)):
             if vec is not None:

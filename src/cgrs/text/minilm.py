@@ -138,7 +138,10 @@ def _export(folder: Path) -> bytes:
 class OnnxMiniLM:
     """The pooled parts on ONNX Runtime (CPU, fp32): the process's one MiniLM session, exported at first use
     into ``<cache_dir>/models`` (``cgrs.onnx_cache``). Texts are batched longest first, as sentence-transformers
-    does, so a batch pads little."""
+    does, so a batch pads little. The session's last texts and features are kept: the lite text tower and the
+    sentence encoder read the same queries one after the other."""
+
+    _last: dict[int, tuple[tuple, np.ndarray]] = {}   # id(session) -> ((batch size, texts), features)
 
     def __init__(self, cache_dir: str | Path | None = None) -> None:
         folder = packaged_minilm_path()
@@ -148,10 +151,15 @@ class OnnxMiniLM:
 
     def features(self, texts: Sequence[str], batch_size: int = 64) -> np.ndarray:
         """(n, dim) float32, as ``TextBackbone.features``."""
+        key = (batch_size, tuple(texts))
+        last = self._last.get(id(self.session))
+        if last is not None and last[0] == key:
+            return last[1].copy()
         out = np.zeros((len(texts), self.dim), dtype=np.float32)
         order = np.argsort([-len(t) for t in texts], kind="stable")
         for start in range(0, len(texts), batch_size):
             rows = order[start:start + batch_size]
             ids, mask = tokenize([texts[i] for i in rows])
             out[rows] = self.session.run(None, {"input_ids": ids, "attention_mask": mask})[0]
+        self._last[id(self.session)] = (key, out.copy())
         return out
