@@ -14,7 +14,7 @@ from cgrs.cpu import CpuInfo, native_reduced_precisions
 from cgrs.data import GalleryImage, load_image
 from cgrs.data.loader import load_images, prefetch
 from cgrs.encoders import ENCODERS
-from cgrs.encoders.lite import LiteEncoder, TowerPrecision, module_maps, pool_parts, resolve_precision, without_precision
+from cgrs.encoders.lite import LiteEncoder, TowerPrecision, module_maps, pool_parts, resolve_precision
 from cgrs.errors import CgrsError, ImageLoadError, ModelLoadError
 
 DEMO = Path(__file__).resolve().parent.parent / "src" / "cgrs" / "assets" / "demo" / "images"
@@ -54,7 +54,7 @@ def test_precision_option_reaches_the_encoder_and_its_id(fp32):
     forced = ENCODERS.create("lite", device="cpu", precision="fp16")
     assert forced.id.startswith("lite:default+image-fp16+text-fp16@")
     assert forced.id.rpartition("@")[2] == fp32.id.rpartition("@")[2]       # same weights hash
-    assert without_precision(forced.id) == forced.model_id == fp32.id == fp32.model_id
+    assert forced.model_id == fp32.id == fp32.model_id
     with pytest.raises(CgrsError, match="precision"):
         ENCODERS.create("lite", device="cpu", precision="half")
 

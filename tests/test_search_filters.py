@@ -13,6 +13,7 @@ import pytest
 from PIL import Image
 
 from cgrs import Retriever
+from cgrs.errors import DataError
 from conftest import DEMO, run_cli
 from test_metadata import _dms
 
@@ -72,6 +73,10 @@ def test_a_filter_restricts_the_rows_before_the_top_k(retriever):
     assert set(_ids(retriever.search(QUERY, k=10, where={"after": "2024-05-01", "before": "2024-05-31"}))) == forests
     assert set(_ids(retriever.search(QUERY, k=50, where={"folder": "site-a"}))) == forests
     assert len(retriever.search(QUERY, where={"near": (0.0, 0.0), "within_km": 1})) == 0
+    for bad, culprit in (({"nerar": (1, 2)}, "nerar"), ({"within_km": 2}, "within_km"), ({"after": "May"}, "after")):
+        with pytest.raises(DataError, match=culprit) as info:
+            retriever.search(QUERY, where=bad)
+        assert "Value error" not in str(info.value)
 
 
 def test_a_box_across_the_antimeridian(retriever):

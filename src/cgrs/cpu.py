@@ -39,10 +39,6 @@ class CpuInfo:
         """fp16 arithmetic in hardware (AVX512-FP16 or AMX-FP16)."""
         return bool(self.flags & {"avx512_fp16", "amx_fp16"})
 
-    @property
-    def kernel_flags(self) -> list[str]:
-        return [f for f in KERNEL_FLAGS if f in self.flags]
-
 
 def parse_cpuinfo(text: str) -> CpuInfo:
     """A ``CpuInfo`` from the text of ``/proc/cpuinfo`` (the first processor's lines)."""

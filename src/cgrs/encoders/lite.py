@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import re
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from functools import cached_property
@@ -146,12 +145,6 @@ class TowerPrecision:
     def tag(self) -> str:
         """``""`` for fp32 throughout (the reference vectors), else ``+image-fp16+text-bf16``."""
         return "" if self.image == self.text == "fp32" else f"+image-{self.image}+text-{self.text}"
-
-
-def without_precision(encoder_id: str) -> str:
-    """An encoder id without the precision tag (``lite:default+image-fp16+text-bf16@h`` -> ``lite:default@h``):
-    what names the model, for settings that do not depend on the precision (a calibrated fusion)."""
-    return re.sub(r"\+image-(?:fp32|bf16|fp16)\+text-(?:fp32|bf16|fp16)(?=@)", "", encoder_id)
 
 
 def resolve_precision(precision: str, device: str = "cpu", info: CpuInfo | None = None) -> TowerPrecision:
@@ -519,18 +512,17 @@ def read_config(folder: Path) -> tuple[LiteHeadConfig, str]:
     return config, file_sha256(weights)
 
 
-def load_heads(folder: Path, device: str = "cpu"):
-    """(heads module in eval mode, config, weights sha256) from a trained folder."""
+def load_heads(folder: Path, config: LiteHeadConfig, device: str = "cpu"):
+    """The heads module of a trained folder (``config``: its ``read_config``), in eval mode."""
     from safetensors.torch import load_file
 
-    config, digest = read_config(folder)
     heads = build_heads(config)
     weights = Path(folder) / HEADS_FILE
     try:
         heads.load_state_dict(load_file(str(weights)), strict=True)
     except Exception as exc:
         raise ModelLoadError(f"{weights}: cannot load the lite heads ({exc})") from exc
-    return heads.to(device).eval(), config, digest
+    return heads.to(device).eval()
 
 
 class LiteEncoder(DualEncoder):
@@ -569,7 +561,7 @@ class LiteEncoder(DualEncoder):
     @cached_property
     def heads(self):
         """The torch heads (for the torch towers, the graphs' export and ``embed_*_features``)."""
-        return load_heads(self.folder, self.device)[0]
+        return load_heads(self.folder, self.config, self.device)
 
     @cached_property
     def image_backbone(self) -> ImageBackbone:

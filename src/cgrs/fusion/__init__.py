@@ -88,7 +88,7 @@ class FusionSettings:
     file: str | None = None  # the calibration file, when calibrated
 
     def describe(self) -> str:
-        """``alpha 1 (calibrated for caption transfer: captions do not change the order), normalisation 'none'``."""
+        """``alpha 1 (calibrated for caption transfer: captions do not change the order), coarse normalisation 'none'``."""
         inert = ": captions do not change the order" if self.alpha == 1 else ""
         return f"alpha {self.alpha:g} ({self.source}{inert}), coarse normalisation {self.normalization!r}"
 

@@ -114,7 +114,7 @@ class Pipeline:
         validate_executor(self.config)
         self._caption_vectors: dict[str, np.ndarray] = {}
         if share is not None:  # a variant of ``share`` (another captioner setting): its models and stores
-            for name in ("encoder", "rescorer", "text_encoder", "caption_store", "embedding_store"):
+            for name in ("encoder", "rescorer", "text_encoder", "caption_store", "embedding_store", "metadata_store"):
                 self.__dict__[name] = getattr(share, name)
 
     # -- models, loaded on first use ------------------------------------------------------------

@@ -281,7 +281,8 @@ def calibrate(pipeline: Pipeline, dataset: Dataset, settings: CalibrationSetting
     captioner = pipeline.captioner
     held_out = hasattr(captioner, "reference") and hasattr(captioner, "exclude")
     if held_out:
-        outside = sum(1 for image in dataset.images if image.key not in set(captioner.reference.keys))
+        reference = set(captioner.reference.keys)
+        outside = sum(1 for image in dataset.images if image.key not in reference)
         if outside:
             raise DataError(f"dataset {dataset.name!r}: {outside} of {len(dataset.images)} images are not in the "
                             f"captioner's reference set {captioner.reference.folder}; calibrate caption "

@@ -16,14 +16,13 @@ import sys
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
-from pydantic import ValidationError
-
 from ..data.dataset import Dataset, GalleryImage
 from ..data.filters import Where
 from ..data.images import path_text
 from ..errors import DataError
 from ..fusion import Ranked
 from ..io import check_text
+from ..registry import validate_options
 from .config import PipelineConfig
 from .core import GalleryIndex, Pipeline, SearchResult
 
@@ -156,10 +155,7 @@ class Retriever:
         gallery = self._gallery()
         texts = [] if query is None and image is not None else self._texts(query)
         if isinstance(where, dict):
-            try:
-                where = Where(**where)
-            except ValidationError as exc:
-                raise DataError(f"where: {exc.errors()[0]['loc'][0]}: {exc.errors()[0]['msg']}") from None
+            where = validate_options(Where, where, "where")
         results = self.pipeline.search(gallery, texts, self._k(k), alpha, where=where, image=image, dedupe=dedupe)
         return results[0] if isinstance(query, str) or query is None else results
 

@@ -60,7 +60,7 @@ class AnyText(Convertor):
 register_url_convertor("anytext", AnyText())
 
 # -- response models (for the OpenAPI spec) ---------------------------------------------------------
-# One definition of a hit, the ranking core's (cgrs.pipeline.ranking.Hit), less the server-side fields.
+# One definition of a hit, the ranking core's (cgrs.fusion.Hit), less the server-side fields.
 HitModel = create_model("ApiHit", **{name: (f.annotation, f) for name, f in Hit.model_fields.items()
                                      if name not in PRIVATE_HIT_FIELDS},
                         image_url=(str, Field(description="the image, relative to the server (?size=N: a thumbnail)")),

@@ -45,13 +45,14 @@ class MeanPoolingOptions(Options):
 @TEXT_ENCODERS.register("st", "sentence-transformers model: st:<hub id or local folder>", options=SentenceOptions,
                         argument="hub id or local folder")
 class SentenceTransformerEncoder(SentenceEncoder):
-    """A sentence-transformers model; ``id`` names the model.
+    """A sentence-transformers model; ``id`` names the model (default: its name and weights' fingerprint).
 
     Example:
         >>> encoder = SentenceTransformerEncoder(str(packaged_minilm_path()), device="cpu")  # doctest: +SKIP
     """
 
-    def __init__(self, model: str | None = None, device: str | None = None, batch_size: int = 64) -> None:
+    def __init__(self, model: str | None = None, device: str | None = None, batch_size: int = 64,
+                 id: str | None = None) -> None:
         from sentence_transformers import SentenceTransformer
 
         quiet_transformers()
@@ -64,7 +65,7 @@ class SentenceTransformerEncoder(SentenceEncoder):
         self.batch_size = batch_size
         self.dim = int(self.model.get_embedding_dimension() if hasattr(self.model, "get_embedding_dimension")
                        else self.model.get_sentence_embedding_dimension())
-        self.id = f"st:{Path(source).name if Path(source).exists() else source}@{weights_fingerprint(source)}"
+        self.id = id or f"st:{Path(source).name if Path(source).exists() else source}@{weights_fingerprint(source)}"
 
     def encode(self, texts: Sequence[str]) -> np.ndarray:
         if not texts:
@@ -95,9 +96,7 @@ def packaged_minilm(_argument: None, options: MiniLMOptions) -> SentenceEncoder:
     """ONNX Runtime on the CPU (``device`` None or ``cpu``), sentence-transformers on another device; one id."""
     if options.device in (None, "cpu"):
         return MiniLMEncoder(options.batch_size, options.cache_dir)
-    encoder = SentenceTransformerEncoder(str(packaged_minilm_path()), device=options.device, batch_size=options.batch_size)
-    encoder.id = MiniLMEncoder.id
-    return encoder
+    return SentenceTransformerEncoder(str(packaged_minilm_path()), options.device, options.batch_size, id=MiniLMEncoder.id)
 
 
 @TEXT_ENCODERS.register("bert-mean", "transformers AutoModel + mean pooling: bert-mean:<hub id or local folder> (the paper's BERT)",
