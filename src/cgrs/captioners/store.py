@@ -344,8 +344,8 @@ class CaptionStore:
 
     # -- batch jobs ------------------------------------------------------------------------------
     def record_batch_file(self, row: dict[str, Any], requests: Iterable[tuple[str, str, str | None]]) -> None:
-        """Record a request file (``BATCH_FILE_COLUMNS``) and its ``(custom_id, image key, image id)``
-        requests in one transaction, before the file is sent anywhere."""
+        """Record a request file (``row``: a batch_files row, column -> value) and its ``(custom_id, image
+        key, image id)`` requests in one transaction, before the file is sent anywhere."""
         values = dict.fromkeys(("created_at", "updated_at"), time.time()) | row
         with self._transaction() as db:
             db.execute(f"INSERT INTO batch_files ({', '.join(values)}) VALUES ({', '.join('?' * len(values))})",

@@ -11,7 +11,7 @@ from rich.table import Table
 
 from ..errors import DataError
 from .app import app
-from .common import console, open_pipeline, out, pipeline_flags, progress_bars
+from .common import PIPELINE_FLAGS, adds_flags, console, open_pipeline, out, progress_bars
 
 
 def _command_line(ctx: typer.Context) -> str:
@@ -21,7 +21,8 @@ def _command_line(ctx: typer.Context) -> str:
         value = ctx.params.get(param.name)
         if value is None or value == param.default:
             continue
-        parts += [param.opts[0], str(value)]
+        for item in value if isinstance(value, (list, tuple)) else [value]:
+            parts += [param.opts[0], str(item)]
     return shlex.join(parts)
 
 
@@ -32,8 +33,8 @@ def _normalizations(text: str) -> tuple[str, ...]:
     return values
 
 
-@app.command()
-@pipeline_flags
+@app.command()  # alpha and the normalisation are what it fits: no --alpha, no --normalization
+@adds_flags("flags", {k: v for k, v in PIPELINE_FLAGS.items() if k not in ("alpha", "normalization")})
 def calibrate(ctx: typer.Context, flags: dict,
               data: Annotated[Path, typer.Option("--data", "-d", help="captions JSONL (file or folder) to fit on")],
               split: Annotated[str, typer.Option("--split", help="split to fit on (never the one you evaluate on)")] = "train",

@@ -33,6 +33,7 @@ from .common import (
     SplitOpt,
     TopKOpt,
     build_config,
+    build_gallery,
     check_output_dir,
     check_output_file,
     check_range,
@@ -96,12 +97,12 @@ def _captioner_config(config: Optional[Path], captioner: Optional[str], option: 
                       max_tokens: Optional[int], settings: dict[str, Any], cache: str | None = "write",
                       **flags: Any) -> PipelineConfig:
     """The config of a captioning command: the file, then the flags; the captioner's settings from the
-    file's captioner_options, then ``settings`` (flags that are not None), --max-tokens and -O. Checked
-    before anything is built."""
+    file's captioner_options and --set, then ``settings`` (flags that are not None), --max-tokens and -O.
+    Checked before anything is built."""
     from ..registry import parse_key_values
 
     check_range(max_tokens, "--max-tokens", low=1)
-    base = build_config(config, captioner=captioner)
+    base = build_config(config, captioner=captioner, set=flags.get("set"))
     options = base.captioner_options | {k: v for k, v in settings.items() if v is not None}
     if max_tokens is not None:
         options["max_new_tokens" if base.captioner.startswith("transformers") else "max_tokens"] = max_tokens
@@ -113,9 +114,7 @@ def _images(pipe: Pipeline, dataset, gallery_only: bool) -> tuple[list, str]:
     """The images to caption and what they are: the gallery, or the top-K candidates of its queries."""
     if gallery_only or not dataset.queries:
         return dataset.images, "the gallery"
-    with progress_bars() as bars:
-        gallery = pipe.build_index(dataset.images, bars("embed gallery", pipe.pending_embeddings(dataset.images)),
-                                   root=dataset.root)
+    gallery = build_gallery(pipe, dataset)
     candidates = pipe.candidates(gallery, [q.text for q in dataset.queries], captions=False)
     images = [gallery.images[r] for r in sorted(set(candidates.rows.ravel().tolist()))]
     return images, f"the top-{pipe.config.top_k} candidates of {len(dataset.queries)} queries"

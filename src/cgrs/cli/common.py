@@ -3,6 +3,7 @@ progress bars and the checks run before any work."""
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import inspect
 import math
@@ -59,7 +60,7 @@ DATA_FLAGS: dict[str, Any] = {
 }
 
 
-def _adds(group: str, flags: dict[str, Any]) -> Callable[[Callable], Callable]:
+def adds_flags(group: str, flags: dict[str, Any]) -> Callable[[Callable], Callable]:
     """A decorator adding ``flags`` to a command's options; the command gets them as one dict ``group``."""
     def decorator(command: Callable) -> Callable:
         signature = inspect.signature(command, eval_str=True)
@@ -80,27 +81,26 @@ def _adds(group: str, flags: dict[str, Any]) -> Callable[[Callable], Callable]:
     return decorator
 
 
-pipeline_flags = _adds("flags", PIPELINE_FLAGS)
-data_flags = _adds("data", DATA_FLAGS)
+pipeline_flags = adds_flags("flags", PIPELINE_FLAGS)
+data_flags = adds_flags("data", DATA_FLAGS)
 
 
 def parse_set(pairs: list[str] | None) -> dict[str, Any]:
-    """``--set`` pairs as config values: ``top_k=30`` -> {"top_k": 30}, ``encoder_options.precision=fp32`` ->
-    {"encoder_options": {"precision": "fp32"}}; a value is read as TOML, else kept as text."""
+    """``--set`` pairs (``registry.parse_key_values``) as config values: ``top_k=30`` -> {"top_k": 30},
+    ``encoder_options.precision=fp32`` -> {"encoder_options": {"precision": "fp32"}}; a value is read as
+    TOML, else kept as text."""
+    from ..registry import parse_key_values
+
     values: dict[str, Any] = {}
-    for pair in pairs or ():
-        key, sep, raw = pair.partition("=")
-        section, _, name = key.strip().rpartition(".")
-        if not sep or not name or "." in section:
-            raise DataError(f"--set {pair!r}: expected KEY=VALUE or SECTION.KEY=VALUE")
+    for key, raw in parse_key_values(pairs, flag="--set").items():
+        section, _, name = key.rpartition(".")
+        if not name or "." in section:
+            raise DataError(f"--set {key}={raw}: expected KEY=VALUE or SECTION.KEY=VALUE")
         try:
-            value = tomllib.loads(f"v = {raw.strip()}")["v"]
+            value = tomllib.loads(f"v = {raw}")["v"]
         except tomllib.TOMLDecodeError:
-            value = raw.strip()
-        if section:
-            values.setdefault(section, {})[name.replace("-", "_")] = value
-        else:
-            values[name] = value
+            value = raw
+        (values.setdefault(section, {}) if section else values)[name] = value
     return values
 
 
@@ -111,13 +111,14 @@ def build_config(config: Optional[Path] = None, cache: Optional[str] = None, **f
     from ..pipeline import PipelineConfig
 
     values = parse_set(flags.pop("set", None))
+    where = "--cache-dir" if flags.get("cache_dir") is not None else "--set cache_dir" if "cache_dir" in values else None
     for key, value in flags.items():
         if value is not None:
             values[key] = {**values.get(key, {}), **value} if isinstance(value, dict) else value
     cfg = PipelineConfig.load(config, **values)
     if cache is not None:
-        where = "--cache-dir" if "cache_dir" in values else "cache_dir of the config" if config else \
-            "CGRS_CACHE_DIR" if os.environ.get("CGRS_CACHE_DIR", "").strip() else "the default cache folder"
+        where = where or (f"cache_dir of {config}" if "cache_dir" in cfg.model_fields_set else "CGRS_CACHE_DIR"
+                          if os.environ.get("CGRS_CACHE_DIR", "").strip() else "the default cache folder")
         check_cache_dir(cfg.cache_dir, where, writable=cache == "write")
     return cfg
 
@@ -138,6 +139,14 @@ def load_dataset(data: dict[str, Any]):
         return open_dataset(DEMO_GALLERY, data.get("split") or "val")
     return open_dataset(data["data"], data.get("split"), data.get("queries"), data.get("image_root"),
                         bool(data.get("off_by_one")))
+
+
+def build_gallery(pipe, dataset, bars=None):
+    """The dataset's gallery embedded (what the store lacks) and indexed, with a progress bar (of ``bars``,
+    else of its own)."""
+    with contextlib.nullcontext(bars) if bars else progress_bars() as bars:
+        return pipe.build_index(dataset.images, bars("embed gallery", pipe.pending_embeddings(dataset.images)),
+                                root=dataset.root)
 
 
 def print_report(report) -> None:
@@ -228,17 +237,6 @@ def check_output_dir(path: Path, flag: str) -> Path:
     return path
 
 
-def write_output(path: Path, text: str, flag: str) -> None:
-    """Write a command's output file all or nothing (``cgrs.io.atomic_write``); a full disk or another
-    write error is one line naming the file."""
-    from ..io import atomic_write
-
-    try:
-        atomic_write(path, text)
-    except OSError as exc:
-        raise DataError(f"{flag}: {exc.strerror or exc} writing {path}") from None
-
-
 def check_cache_dir(path: Path, source: str = "--cache-dir", writable: bool = True) -> bool:
     """Before any work: the cache folder is usable. Returns whether it can be written.
 
@@ -272,6 +270,4 @@ def check_cache_dir(path: Path, source: str = "--cache-dir", writable: bool = Tr
 
 # single flag types, for commands that list their flags one by one
 DataOpt, SplitOpt, QueriesOpt, ImageRootOpt = (DATA_FLAGS[n] for n in ("data", "split", "queries", "image_root"))
-EncoderOpt, CaptionerOpt, PromptOpt, TopKOpt, ExecutorOpt, RescorerOpt, TextEncoderOpt, PoolingOpt = (
-    PIPELINE_FLAGS[n] for n in ("encoder", "captioner", "prompt", "top_k", "executor", "rescorer", "text_encoder",
-                                "caption_pooling"))
+EncoderOpt, CaptionerOpt, PromptOpt, TopKOpt = (PIPELINE_FLAGS[n] for n in ("encoder", "captioner", "prompt", "top_k"))

@@ -12,12 +12,14 @@ import typer
 from rich.table import Table
 
 from ..errors import DataError
+from ..io import atomic_write
 from ..pipeline import Pipeline, prepare
 from ..pipeline import evaluate as run_evaluate
 from ..pipeline import sweep_alpha as run_sweep
 from .app import app
 from .common import (
     build_config,
+    build_gallery,
     check_output_dir,
     check_output_file,
     check_query_text,
@@ -29,17 +31,9 @@ from .common import (
     pipeline_flags,
     print_report,
     progress_bars,
-    write_output,
 )
 
 MAX_SWEEP_STEPS = 1001  # alphas 0, 0.001, ..., 1: finer than any difference recall can show
-
-
-def _gallery(pipe: Pipeline, dataset):
-    """The dataset's gallery embedded (what the store lacks) and indexed, with a progress bar."""
-    with progress_bars() as bars:
-        return pipe.build_index(dataset.images, bars("embed gallery", pipe.pending_embeddings(dataset.images)),
-                                root=dataset.root)
 
 
 @app.command()
@@ -55,7 +49,7 @@ def index(flags: dict, data: dict,
     dataset = load_dataset(data)
     pending = pipe.pending_embeddings(dataset.images)
     start = time.perf_counter()
-    gallery = _gallery(pipe, dataset)
+    gallery = build_gallery(pipe, dataset)
     elapsed = time.perf_counter() - start
     out.print(f"indexed {len(gallery)} images with {pipe.encoder.id} ({pending} embedded now, "
               f"{len(gallery) - pending} from the store) in {elapsed:.1f}s by executor {pipe.config.executor}; "
@@ -107,7 +101,7 @@ def search(flags: dict, data: dict,
     where = parse_where(**{"--near": near, "--within": within, "--bbox": bbox, "--after": after, "--before": before,
                            "--folder": folder, "--platform": platform, "--min-score": min_score})
     pipe = open_pipeline(flags)
-    gallery = _gallery(pipe, load_dataset(data))
+    gallery = build_gallery(pipe, load_dataset(data))
     results = pipe.search(gallery, texts, k, where=where, image=image, dedupe=dedupe)
     if as_json:
         answers = [result.as_dict() for result in results]
@@ -183,9 +177,8 @@ def evaluate(flags: dict, data: dict, ks: KsOpt = "1,5,10",
         with progress_bars() as bars:
             robust = evaluate_corruptions(pipe, dataset, corruptions, ks_, bars)
         out.print(robust.markdown())
-        for path, flag in ((output_json, "--output-json"), (report_json, "--report-json")):
-            if path:
-                write_output(path, json.dumps(robust.to_json(), indent=2) + "\n", flag)
+        for path in filter(None, (output_json, report_json)):
+            atomic_write(path, json.dumps(robust.to_json(), indent=2) + "\n")
         pipe.close()
         return
     directions = ("text_to_image",) if text_to_image_only else ("text_to_image", "image_to_text")
@@ -197,9 +190,9 @@ def evaluate(flags: dict, data: dict, ks: KsOpt = "1,5,10",
     print_report(report)
     out.print(f"fusion: {pipe.fusion_settings().describe()}; top-{pipe.config.top_k}; captioner {pipe.captioner.id}")
     if output_json:
-        write_output(output_json, json.dumps(report.summary(), indent=2) + "\n", "--output-json")
+        atomic_write(output_json, json.dumps(report.summary(), indent=2) + "\n")
     if report_json:
-        write_output(report_json, json.dumps(report.to_json(), indent=2) + "\n", "--report-json")
+        atomic_write(report_json, json.dumps(report.to_json(), indent=2) + "\n")
     if report_dir:
         from ..report import write_evaluation_report
 
@@ -225,7 +218,7 @@ def sweep_alpha(flags: dict, data: dict, ks: KsOpt = "1,5,10",
     from ..report.plots import alpha_sweep as plot_sweep
 
     plot_sweep(result, output / "alpha_sweep.png", dataset.name)
-    write_output(output / "alpha_sweep.md", f"# Alpha sweep on {dataset.name}\n\n{result.markdown()}\n", "--output")
+    atomic_write(output / "alpha_sweep.md", f"# Alpha sweep on {dataset.name}\n\n{result.markdown()}\n")
     out.print(result.markdown())
     out.print(f"wrote {output / 'alpha_sweep.png'} and {output / 'alpha_sweep.md'}")
     pipe.close()

@@ -9,7 +9,7 @@ import typer
 
 from ..errors import DataError
 from .app import app
-from .common import check_range, console, data_flags, load_dataset, open_pipeline, pipeline_flags, progress_bars
+from .common import build_gallery, check_range, console, data_flags, load_dataset, open_pipeline, pipeline_flags, progress_bars
 
 LOG_LEVELS = ("critical", "error", "warning", "info", "debug", "trace")  # uvicorn's
 
@@ -45,8 +45,7 @@ def serve(flags: dict, data: dict,
     dataset = load_dataset(data)
     limits = ServiceLimits(max_k=max_k, max_query_chars=max_query_chars)
     with progress_bars() as bars:
-        gallery = pipe.build_index(dataset.images, bars("embed gallery", pipe.pending_embeddings(dataset.images)),
-                                   root=dataset.root)
+        gallery = build_gallery(pipe, dataset, bars)
         web = create_app(pipe, gallery, limits=limits, caption_gallery=caption_gallery, progress=bars,
                          title=f"cgrs: {dataset.name}")
     shown = f"[{host}]" if ":" in host else host

@@ -19,7 +19,7 @@ class RankedImage:
 
     hit: Hit
     relevant: bool = False
-    path: Path | None = None       # the image to thumbnail (None: a placeholder); ``hit.path`` once Hit carries it
+    path: Path | None = None       # the image to thumbnail (None: a placeholder)
 
 
 @dataclass
