@@ -536,33 +536,33 @@ def where_model(monkeypatch):
 
 def test_filters_example_and_dedupe_reach_the_library(pipe_and_gallery, monkeypatch, where_model):
     """Issue 22's query parameters become one ``Where`` and the ``image`` / ``dedupe`` arguments of
-    ``Pipeline.search``, which runs per alpha (recorded here; the filtering itself is the library's,
-    tests/test_search_filters.py); a plain query still goes through the candidate cache."""
+    ``Pipeline.search_candidates`` (recorded here; the filtering itself is the library's,
+    tests/test_search_filters.py), whose candidates are kept and re-fused for another alpha."""
     pipe, gallery = pipe_and_gallery
-    calls, real = [], pipe.search
+    calls, real = [], pipe.search_candidates
 
-    def search(gallery, texts, k=None, alpha=None, **options):
-        calls.append((texts, k, alpha, options))
-        return real(gallery, texts or "an example", k, alpha)
+    def search_candidates(gallery, texts, k=None, **options):
+        calls.append((texts, k, options))
+        return real(gallery, texts or "an example", k)
 
-    monkeypatch.setattr(pipe, "search", search)
+    monkeypatch.setattr(pipe, "search_candidates", search_candidates)
     like = gallery.images[5].image_id
     with _client_over(pipe, gallery, gallery.images) as c:
         params = {"q": "a parking lot", "near": "47.37,8.54", "within": 2, "bbox": "170,-10,-170,10", "after": "2024-05-01",
                   "before": "2024-06-01", "folder": "drone/day1", "platform": "drone", "min_score": 0.1, "dedupe": 0.97}
         r = c.get("/api/search", params=params)
         assert r.status_code == 200 and r.json()["fusion"] is None, r.text  # the page asks again for another alpha
-        assert calls[-1] == ("a parking lot", 20, None, {"dedupe": 0.97, "where": where_model(
+        assert calls[-1] == ("a parking lot", 20, {"dedupe": 0.97, "where": where_model(
             near=(47.37, 8.54), within_km=2, bbox=(170, -10, -170, 10), after="2024-05-01", before="2024-06-01",
             folder="drone/day1", platform="drone", min_score=0.1)})
         assert c.get("/api/search", params=params).headers["x-cache"] == "hit"
         assert c.get("/api/search", params=dict(params, folder="drone/day2")).headers["x-cache"] == "miss"
-        c.get("/api/search", params=dict(params, alpha=0.5))
-        assert len(calls) == 3 and calls[-1][2] == 0.5
+        again = c.get("/api/search", params=dict(params, alpha=0.5)).json()
+        assert len(calls) == 2 and again["stage1_cached"] is True and again["alpha"] == 0.5
         r = c.get("/api/search", params={"like": like, "k": 5})
-        assert r.status_code == 200 and r.json()["like"] == like and calls[-1] == (None, 5, None, {"image": like})
+        assert r.status_code == 200 and r.json()["like"] == like and calls[-1] == (None, 5, {"image": like})
         body = c.get("/api/search", params={"q": "a parking lot"}).json()
-        assert len(calls) == 4 and body["fusion"] is not None  # no filter: candidates, re-fused per alpha
+        assert len(calls) == 3 and body["fusion"] is not None  # no filter: the plain candidates, fusion on the page
         for bad, name in [({"near": "47.3"}, "near"), ({"near": "a,b"}, "near"), ({"platform": "boat"}, "platform"),
                           ({"after": "last week"}, "after"), ({"within": -1}, "within"), ({"like": "nosuchimage"}, "like"),
                           ({"dedupe": 1.5}, "dedupe")]:
@@ -587,6 +587,7 @@ def test_filters_and_example_over_a_library_that_has_them(pipe_and_gallery, tmp_
     from fastapi.testclient import TestClient
 
     from cgrs.data import open_dataset
+    from cgrs.data.filters import parse_where
 
     pipe, gallery = pipe_and_gallery
     root = tmp_path / "g"
@@ -607,6 +608,12 @@ def test_filters_and_example_over_a_library_that_has_them(pipe_and_gallery, tmp_
             hits = c.get("/api/search", params={"q": "a harbor with boats", "k": 10, **params}).json()["hits"]
             assert {h["image_id"] for h in hits} == site, params
             assert all(h["lat"] == pytest.approx(47.0, abs=0.01) and h["lon"] == pytest.approx(8.5) for h in hits)
+        # another alpha re-fuses the filtered candidates the server keeps: stage 1 does not run again
+        reranked = c.get("/api/search", params={"q": "a harbor with boats", "k": 10, "folder": "site-a", "alpha": 0.2}).json()
+        assert reranked["stage1_cached"] is True and reranked["alpha"] == 0.2
+        assert {h["image_id"] for h in reranked["hits"]} == site
+        one = pipe.search(built, "a harbor with boats", 10, 0.2, where=parse_where(**{"--folder": "site-a"}))[0]
+        assert [h["image_id"] for h in reranked["hits"]] == [h.image_id for h in one]   # as the library ranks them
         example = sorted(site)[2]
         hits = c.get("/api/search", params={"like": example, "k": 3}).json()["hits"]
         assert hits[0]["image_id"] == example and "path" not in hits[0]

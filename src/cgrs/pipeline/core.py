@@ -338,7 +338,11 @@ class Pipeline:
             >>> ranked = pipeline.rank(gallery, ["a river with a bridge"], k=10)  # doctest: +SKIP
             >>> ranked.rows[0][:3]  # gallery rows, best first  # doctest: +SKIP
         """
-        cand = self.candidates(gallery, texts, k, progress=progress, mask=mask, query_vectors=query_vectors)
+        return self.fuse(self.candidates(gallery, texts, k, progress=progress, mask=mask, query_vectors=query_vectors),
+                         alpha)
+
+    def fuse(self, cand: Candidates, alpha: float | None = None) -> Ranked:
+        """Candidates with caption scores in final order, by the fusion ``fusion_settings(alpha)`` names."""
         fusion = self.fusion_settings(alpha)
         t = time.perf_counter()
         ranked = rank_candidates(cand, fusion.alpha, fusion.normalization)
@@ -381,6 +385,14 @@ class Pipeline:
             dedupe: hide a hit whose stage-1 cosine with a better hit is at least this (near-duplicate
                 frames); ``SearchResult.hidden`` counts them.
         """
+        found = self.search_candidates(gallery, texts, k, where=where, image=image, dedupe=dedupe)
+        return self.search_results(gallery, found, k, alpha, where=where, dedupe=dedupe)
+
+    def search_candidates(self, gallery: GalleryIndex, texts: str | Sequence[str] | None, k: int | None = None, *,
+                          where: Where | None = None, image: str | Path | None = None,
+                          dedupe: float | None = None) -> tuple[Candidates, list[str], int]:
+        """The part of ``search`` no alpha changes (the server keeps it): the candidates, captions scored
+        (None for an example image alone), the query texts and how many images lacked filtered metadata."""
         texts = [texts] if isinstance(texts, str) else list(texts or [])
         mask, without = where.mask(gallery.meta) if where is not None else (None, 0)
         k = k or self.config.top_k
@@ -390,21 +402,30 @@ class Pipeline:
             example = self.example_vector(gallery, image)
             vectors = example[None] if not texts else self.encode_queries(texts) + example
             vectors = vectors / np.maximum(np.linalg.norm(vectors, axis=1, keepdims=True), 1e-12)
-        if texts:
-            ranked = self.rank(gallery, texts, depth, alpha, mask=mask, query_vectors=vectors)
-        else:  # an example image alone: no text to compare captions with, so the coarse order
+        if not texts:  # an example image alone: no text to compare captions with
             texts = [f"image {Path(str(image)).name}"]
-            cand = self.candidates(gallery, texts, depth, captions=False, query_vectors=vectors, mask=mask)
-            cand.caption = np.full(cand.rows.shape, MISSING_CAPTION_SCORE, np.float32)
-            ranked = rank_candidates(cand, 1.0, "none")
+            return self.candidates(gallery, texts, depth, captions=False, query_vectors=vectors, mask=mask), texts, without
+        return self.candidates(gallery, texts, depth, mask=mask, query_vectors=vectors), texts, without
+
+    def search_results(self, gallery: GalleryIndex, found: tuple[Candidates, list[str], int], k: int | None = None,
+                       alpha: float | None = None, *, where: Where | None = None,
+                       dedupe: float | None = None) -> list[SearchResult]:
+        """``search``'s second part: ``search_candidates``'s output fused for ``alpha``, cut by ``min_score``,
+        near-duplicates hidden, ``k`` hits each."""
+        cand, texts, without = found
+        if cand.caption is None:  # an example image alone: the coarse order
+            ranked = rank_candidates(replace(cand, caption=np.full(cand.rows.shape, MISSING_CAPTION_SCORE, np.float32)),
+                                     1.0, "none")
             ranked.fusion = FusionSettings(1.0, "none", "search by example image: no query text for the captions")
+        else:
+            ranked = self.fuse(cand, alpha)
         results = self.results(gallery, ranked, texts)
         for result in results:
             kept = [h for h in result if where is None or where.min_score is None
                     or (h.coarse_score if h.final_score is None else h.final_score) >= where.min_score]
             shown = _distinct(kept, gallery, dedupe) if dedupe is not None else kept
             result.hidden, result.without_meta = len(kept) - len(shown), without
-            result[:] = shown[:k]
+            result[:] = shown[:k or self.config.top_k]
         return results
 
     def close(self) -> None:

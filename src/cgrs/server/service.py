@@ -22,7 +22,7 @@ import time
 from concurrent.futures import Future
 from dataclasses import dataclass
 from functools import cached_property
-from typing import Any, Callable, Generic, Hashable, TypeVar
+from typing import Any, Callable, Generic, Hashable, TypeVar, Union
 from urllib.parse import quote
 
 import cachetools
@@ -84,7 +84,7 @@ class ServiceLimits:
 
 # Everything about one (query, k, options) that took model time: its candidates (one row, caption scores
 # set) and how many queries shared the model batch.
-CandidateSet = tuple[Candidates, int]
+CandidateSet = tuple[Union[Candidates, tuple[Candidates, list, int]], int]   # with filters: search_candidates's triple
 Options = tuple[tuple[str, Any], ...]  # keyword arguments of Pipeline.candidates beyond (texts, k), hashable
 
 
@@ -199,10 +199,9 @@ class SearchService:
             groups.setdefault((k, options), []).append(query)
         for (k, options), queries in groups.items():
             try:
-                if options:  # the library's whole search, one query at a time (see ``search``)
-                    kw = dict(options)
-                    alpha = kw.pop("alpha")
-                    results = [(self.pipeline.search(self.gallery, q or None, k, alpha, **kw)[0], 1) for q in queries]
+                if options:  # filters or an example: the library's candidates, one query at a time
+                    results = [(self.pipeline.search_candidates(self.gallery, q or None, k, **dict(options)), 1)
+                               for q in queries]
                 else:
                     cand = self.pipeline.candidates(self.gallery, queries, k)
                     results = [(cand.select(slice(q, q + 1)), len(queries)) for q in range(len(queries))]
@@ -233,21 +232,22 @@ class SearchService:
     def search(self, query: str, k: int | None = None, alpha: float | None = None,
                **options: Any) -> tuple[dict[str, Any], bool]:
         """The ranked answer and whether it was a cache hit. Parameters are assumed validated (the API
-        does it). A plain query's candidates are cached and re-fused for any alpha; with ``options``
-        (``where``, ``image``, ``dedupe`` of ``Pipeline.search``) the library's whole search runs per
-        alpha (its ``min_score`` and ``dedupe`` act on fused scores) and the answer has no ``fusion``
-        block to re-sort by."""
+        does it). Candidates are cached and re-fused for any alpha; with ``options`` (``where``, ``image``,
+        ``dedupe`` of ``Pipeline.search``) through the library's ``search_results`` (``min_score`` and
+        ``dedupe`` act on fused scores), so the answer has no ``fusion`` block for the page to re-sort by."""
         key = self.key(query, k, alpha, options)
         query, k, opts, fusion = key
         answer = self.answers.peek(key)
         if answer is not None:
             return answer, True
         started = time.perf_counter()
-        (cand, batch), from_cache = self._candidates((query, k, opts + (("alpha", alpha),) if opts else opts))
+        (cand, batch), from_cache = self._candidates((query, k, opts))
         t = time.perf_counter()
         if opts:
-            result, summary = cand, None
-            fusion = getattr(result, "fusion", None) or fusion
+            kw = {name: value for name, value in opts if name in ("where", "dedupe")}
+            result, summary = self.pipeline.search_results(self.gallery, cand, k, alpha, **kw)[0], None
+            fusion = result.fusion or fusion
+            cand = cand[0]
         else:
             ranked = rank_candidates(cand, fusion.alpha, fusion.normalization)
             result, summary = self.pipeline.results(self.gallery, ranked, [query])[0], ranked.fusion_summary()
