@@ -50,7 +50,7 @@ def train(model: Annotated[str, typer.Option("--model", "-m", help="lite | geote
           epochs: Annotated[Optional[int], typer.Option("--epochs", help="passes over the training data (default: the trainer's)")] = None,
           lr: Annotated[Optional[float], typer.Option("--lr", help="peak learning rate (default: the trainer's)")] = None,
           batch_size: Annotated[Optional[int], typer.Option("--batch-size", help="examples per step (default: the trainer's)")] = None,
-          seed: Annotated[Optional[int], typer.Option("--seed", help="random seed (default 0)")] = None,
+          seed: Annotated[Optional[int], typer.Option("--seed", help="random seed (default: the trainer's; lite 0, geotext 42)")] = None,
           cache_dir: Annotated[Optional[Path], typer.Option("--cache-dir", help="feature cache (lite)")] = None,
           device: Annotated[Optional[str], typer.Option("--device", help="cpu | cuda | cuda:<n> (default: cuda when available)")] = None,
           set_: Annotated[Optional[list[str]], typer.Option("--set", help="any other trainer field: --set name=value (a TOML value, else text; checked against the trainer's fields)")] = None) -> None:
